@@ -1,0 +1,72 @@
+cmake_minimum_required(VERSION 3.25)
+project(polarig VERSION 0.1.0 LANGUAGES C CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo)
+endif()
+
+option(POLARIG_WERROR "Treat warnings as errors" ON)
+option(POLARIG_BUILD_TESTS "Build the tests" ON)
+option(POLARIG_BUILD_BENCH "Build the benchmarks" ON)
+
+# Strict warnings for our own targets only (not for third-party headers).
+add_library(polarig_warnings INTERFACE)
+target_compile_options(polarig_warnings INTERFACE
+  -Wall -Wextra -Wpedantic -Wshadow -Wnon-virtual-dtor -Wold-style-cast -Wcast-align
+  -Woverloaded-virtual -Wnull-dereference -Wimplicit-fallthrough -Wformat=2
+  $<$<BOOL:${POLARIG_WERROR}>:-Werror>)
+
+find_package(Threads REQUIRED)
+find_package(PkgConfig REQUIRED)
+find_package(nlohmann_json 3 CONFIG REQUIRED)
+find_package(spdlog CONFIG REQUIRED)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgcodecs imgproc)
+find_package(Eigen3 3.3 NO_MODULE REQUIRED)
+find_package(CLI11 CONFIG REQUIRED)
+
+# Hardware libraries: detected and reported here; their back ends come with
+# the hardware issue. Missing ones are said plainly, not silently skipped.
+pkg_check_modules(ARAVIS IMPORTED_TARGET aravis-0.8)
+pkg_check_modules(MODBUS IMPORTED_TARGET libmodbus)
+pkg_check_modules(GPIOD IMPORTED_TARGET libgpiod)
+pkg_check_modules(LIBUSB IMPORTED_TARGET libusb-1.0)
+pkg_check_modules(LIBV4L2 IMPORTED_TARGET libv4l2)
+foreach(lib ARAVIS MODBUS GPIOD LIBUSB LIBV4L2)
+  if(${lib}_FOUND)
+    message(STATUS "polarig: ${lib} ${${lib}_VERSION} found")
+  else()
+    message(STATUS "polarig: ${lib} not found (scripts/install-deps.sh installs it)")
+  endif()
+endforeach()
+
+# Asio is header-only (Debian libasio-dev), used without Boost.
+find_path(ASIO_INCLUDE_DIR asio.hpp REQUIRED)
+add_library(polarig_asio INTERFACE)
+target_include_directories(polarig_asio SYSTEM INTERFACE ${ASIO_INCLUDE_DIR})
+target_compile_definitions(polarig_asio INTERFACE ASIO_STANDALONE ASIO_NO_DEPRECATED)
+
+# Module libraries; dependencies point one way:
+#   common <- drivers <- sim, sequencer; common <- storage; common <- protocol;
+#   config <- (drivers, sequencer); daemon <- everything; cli <- protocol.
+add_subdirectory(common)
+add_subdirectory(drivers)
+add_subdirectory(sim)
+add_subdirectory(sequencer)
+add_subdirectory(storage)
+add_subdirectory(protocol)
+add_subdirectory(config)
+add_subdirectory(daemon)
+add_subdirectory(cli)
+
+if(POLARIG_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest CONFIG REQUIRED)
+  add_subdirectory(tests)
+endif()
+if(POLARIG_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

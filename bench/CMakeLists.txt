@@ -1,0 +1,1 @@
+# Owned by the bench module; filled in by its owner.

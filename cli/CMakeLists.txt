@@ -1,0 +1,1 @@
+# Owned by the cli module; filled in by its owner.

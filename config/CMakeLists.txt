@@ -1,0 +1,1 @@
+# Owned by the config module; filled in by its owner.

@@ -1,0 +1,1 @@
+# Owned by the daemon module; filled in by its owner.

@@ -1,0 +1,1 @@
+# Owned by the protocol module; filled in by its owner.

@@ -1,0 +1,1 @@
+# Owned by the sequencer module; filled in by its owner.

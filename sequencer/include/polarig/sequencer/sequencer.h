@@ -1,0 +1,114 @@
+// Runs takes on its own thread, on absolute deadlines of an injected Clock.
+// All waiting on devices happens in one place (Sequencer::waitFor), each wait
+// bounded by the device's timeout from config.
+// Thread-safety: thread-safe (public methods may be called from any thread;
+// observer callbacks arrive on the sequencer thread).
+#pragma once
+
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "polarig/common/clock.h"
+#include "polarig/common/result.h"
+#include "polarig/drivers/registry.h"
+#include "polarig/sequencer/plan.h"
+
+namespace polarig::sequencer {
+
+enum class RetryScope { Shot, Take };
+
+struct SequencerOptions {
+  RetryScope retry_scope = RetryScope::Shot;
+  int max_retries = 3;                          // re-shoots per take before it fails
+  TimeNs frame_timeout_ns = 200 * kMillisecond; // beyond the expected frame time
+  TimeNs poll_interval_ns = 200 * kMicrosecond; // polarizer in-position polling
+  std::size_t frame_inbox = 64;                 // bounded; overflow drops, counted
+};
+
+enum class TakeStatus { Complete, Failed, Aborted, Interrupted };
+std::string toString(TakeStatus s);
+
+// One shot as it was taken: timing and the frames (which own pool buffers).
+struct ShotCapture {
+  int index = 0;             // protocol index
+  ShotSpec spec;
+  int attempt = 0;           // 0 first time, 1.. for re-shoots
+  TimeNs planned_offset_ns = 0;   // plan's trigger offset from take start
+  TimeNs trigger_deadline_ns = 0; // absolute, when it should have fired
+  TimeNs trigger_ns = 0;          // absolute, when it fired
+  TimeNs take_start_ns = 0;
+  TimeNs skew_ns = 0;             // max - min frame timestamp across cameras
+  std::vector<drivers::Frame> frames;  // one per camera, in rig camera order
+};
+
+struct TakeOutcome {
+  TakeStatus status = TakeStatus::Complete;
+  std::optional<Error> error;  // why it failed (names the device)
+  Plan plan;
+  TimeNs started_ns = 0;
+  TimeNs ended_ns = 0;         // last frame in hand (or stop)
+  int shots_retaken = 0;
+};
+
+// Receives what happens during a take, on the sequencer thread. Must not block
+// for long: frames go to the storage queue, not to disk here.
+class TakeObserver {
+ public:
+  virtual ~TakeObserver() = default;
+  virtual void onTakeStarted(const Plan& plan, TimeNs started_ns) = 0;
+  virtual void onShotCaptured(ShotCapture&& shot) = 0;
+  virtual void onShotFailed(int index, int attempt, const Error& why) = 0;
+  virtual void onTakeEnded(const TakeOutcome& outcome) = 0;
+};
+
+struct TakeRequest {
+  std::string take_id;
+  CaptureProtocol protocol;
+  bool keep_order = false;
+};
+
+enum class StopRequest { None, AfterShot, Abort, Interrupt };
+
+struct SequencerCounters {
+  std::uint64_t frames_dropped = 0;     // late, corrupt, no buffer, inbox full
+  std::uint64_t frames_unexpected = 0;  // arrived outside any shot
+  std::uint64_t shots_retaken = 0;
+  std::vector<double> trigger_error_us; // last take: actual - deadline per shot
+};
+
+class Sequencer {
+ public:
+  Sequencer(drivers::Rig& rig, Clock& clock, SequencerOptions options);
+  ~Sequencer();
+
+  // Starts the cameras' acquisition into the sequencer's frame inbox.
+  Status start();
+  // Stops any take (as Interrupted) and joins the thread.
+  void shutdown();
+
+  // Accepts a take and returns at once; the take runs on the sequencer thread.
+  // NotAllowed/busy while a take runs.
+  Status startTake(TakeRequest request, TakeObserver* observer);
+  // AfterShot: finish the shot in progress, then end the take Interrupted.
+  // Abort: stop now, end Aborted. Interrupt: stop now, end Interrupted.
+  void requestStop(StopRequest kind);
+  bool busy() const;
+  // Blocks until no take runs, or the deadline (clock time) passes.
+  bool waitIdle(TimeNs deadline);
+
+  Plan preview(const CaptureProtocol& protocol, bool keep_order = false) const;
+  SequencerCounters counters() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace polarig::sequencer

@@ -1,0 +1,1 @@
+# Owned by the sim module; filled in by its owner.

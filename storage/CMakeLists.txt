@@ -1,0 +1,1 @@
+# Owned by the storage module; filled in by its owner.

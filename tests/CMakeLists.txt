@@ -1,0 +1,21 @@
+# Tests mirror the tree: tests/unit/<module>/, tests/sim/ (daemon plus simulated
+# rig over the real socket). Each folder registers its own CTest tests.
+include(GoogleTest)
+
+# polarig_add_test(NAME SOURCES... LIBS ...): one GoogleTest executable,
+# each TEST registered with CTest separately.
+function(polarig_add_test name)
+  cmake_parse_arguments(ARG "" "" "SOURCES;LIBS;LABELS" ${ARGN})
+  add_executable(${name} ${ARG_SOURCES})
+  target_link_libraries(${name} PRIVATE ${ARG_LIBS} GTest::gtest GTest::gtest_main GTest::gmock polarig_warnings)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT 240)
+endfunction()
+
+foreach(module common drivers sim sequencer storage protocol config daemon cli)
+  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/unit/${module}/CMakeLists.txt)
+    add_subdirectory(unit/${module})
+  endif()
+endforeach()
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim/CMakeLists.txt)
+  add_subdirectory(sim)
+endif()
