@@ -1,0 +1,107 @@
+#include "polarig/common/files.h"
+
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <cerrno>
+#include <cstring>
+#include <fstream>
+#include <sstream>
+
+namespace polarig {
+
+namespace fs = std::filesystem;
+
+namespace {
+
+Error storageError(const fs::path& path, const char* what, int err) {
+  return makeError(ErrorCode::Storage, err == ENOSPC ? "disk_full" : "io_error",
+                   std::string("cannot ") + what + " " + path.string() + ": " + std::strerror(err));
+}
+
+Status writeAll(int fd, std::string_view bytes, const fs::path& path) {
+  const char* p = bytes.data();
+  std::size_t left = bytes.size();
+  while (left > 0) {
+    const ssize_t n = ::write(fd, p, left);
+    if (n < 0) {
+      if (errno == EINTR) continue;
+      return storageError(path, "write", errno);
+    }
+    p += n;
+    left -= static_cast<std::size_t>(n);
+  }
+  return {};
+}
+
+// Unique within the process and across processes (pid), so concurrent writers
+// of the same target never share a temporary file.
+fs::path tempPathFor(const fs::path& path) {
+  static std::atomic<unsigned> counter{0};
+  return path.parent_path() /
+         ("." + path.filename().string() + ".tmp." + std::to_string(::getpid()) + "." +
+          std::to_string(counter.fetch_add(1)));
+}
+
+}  // namespace
+
+Status writeFileAtomic(const fs::path& path, std::string_view bytes, bool sync) {
+  return writeFileAtomic2(path, bytes, {}, sync);
+}
+
+Status writeFileAtomic2(const fs::path& path, std::string_view header, std::string_view body,
+                        bool sync) {
+  const fs::path tmp = tempPathFor(path);
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+  if (fd < 0) return storageError(tmp, "create", errno);
+  Status st = writeAll(fd, header, tmp);
+  if (st) st = writeAll(fd, body, tmp);
+  if (st && sync && ::fdatasync(fd) != 0) st = storageError(tmp, "flush", errno);
+  if (::close(fd) != 0 && st) st = storageError(tmp, "close", errno);
+  if (st && ::rename(tmp.c_str(), path.c_str()) != 0) st = storageError(path, "rename into", errno);
+  if (!st) {
+    ::unlink(tmp.c_str());
+    return st;
+  }
+  if (sync) return syncDirectory(path.parent_path());
+  return {};
+}
+
+Status syncDirectory(const fs::path& dir) {
+  const int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (fd < 0) return storageError(dir, "open directory", errno);
+  const int rc = ::fsync(fd);
+  const int err = errno;
+  ::close(fd);
+  if (rc != 0) return storageError(dir, "sync directory", err);
+  return {};
+}
+
+Status makeDirectories(const fs::path& dir) {
+  std::error_code ec;
+  fs::create_directories(dir, ec);
+  if (ec) return storageError(dir, "create directory", ec.value());
+  return {};
+}
+
+Result<std::string> readFile(const fs::path& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return storageError(path, "read", errno ? errno : ENOENT);
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+bool isValidName(std::string_view name) {
+  if (name.empty() || name.size() > 64) return false;
+  if (name.front() == '.' || name.front() == '-') return false;
+  for (char c : name) {
+    const bool ok = (c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9') ||
+                    c == '.' || c == '_' || c == '-';
+    if (!ok) return false;
+  }
+  return true;
+}
+
+}  // namespace polarig

@@ -1,0 +1,120 @@
+// The role wrappers: every call into a back end goes through Device::guarded
+// under the device's call mutex, so back ends see one call at a time.
+#include <spdlog/spdlog.h>
+
+#include "polarig/drivers/camera.h"
+#include "polarig/drivers/light.h"
+#include "polarig/drivers/polarizer.h"
+#include "polarig/drivers/trigger.h"
+
+namespace polarig::drivers {
+
+Camera::Camera(std::string id, std::string backend_name, DeviceTiming timing,
+               std::unique_ptr<CameraBackend> backend, std::size_t pool_frames)
+    : Device(std::move(id), DeviceKind::Camera, std::move(backend_name), timing),
+      backend_(std::move(backend)),
+      pool_frames_(pool_frames) {}
+
+CameraModel Camera::model() const {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return backend_->model();
+}
+
+Status Camera::prepareTake(const TakeContext& ctx) {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return guarded("prepare", [&] { return backend_->prepareTake(ctx); });
+}
+
+Status Camera::start(FrameSink sink) {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  if (!pool_) {
+    const std::size_t bytes = backend_->model().frameBytes();
+    if (bytes == 0) return deviceError(id(), "bad_config", id() + ": frame size is zero");
+    pool_ = BufferPool::create(pool_frames_, bytes);
+  }
+  // Count what arrives here, where every back end's frames pass.
+  FrameSink counted = [this, sink = std::move(sink)](Frame&& f) {
+    counters().add(f.status == FrameStatus::Ok ? "frames_delivered" : "frames_corrupt");
+    sink(std::move(f));
+  };
+  return guarded("start", [&] { return backend_->start(std::move(counted), pool_); });
+}
+
+void Camera::stop() {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  try {
+    backend_->stop();
+  } catch (const std::exception& e) {
+    spdlog::warn("device {}: stop threw: {}", id(), e.what());
+  }
+}
+
+std::vector<Attachment> Camera::takeAttachments() {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  try {
+    return backend_->takeAttachments();
+  } catch (const std::exception& e) {
+    spdlog::warn("device {}: attachments failed: {}", id(), e.what());
+    return {};
+  }
+}
+
+Light::Light(std::string id, std::string backend_name, DeviceTiming timing,
+             std::unique_ptr<LightBackend> backend, std::vector<Vec3> leds)
+    : Device(std::move(id), DeviceKind::Light, std::move(backend_name), timing),
+      backend_(std::move(backend)),
+      leds_(std::move(leds)) {}
+
+Status Light::setPattern(const Pattern& pattern) {
+  if (pattern.kind == Pattern::Kind::Point && pattern.led >= static_cast<int>(leds_.size()))
+    return paramError("pattern", "unknown_pattern",
+                      "LED " + std::to_string(pattern.led) + " does not exist on this rig");
+  const std::vector<float> intensities = pattern.intensities(leds_);
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return guarded("set_pattern", [&] { return backend_->setPattern(pattern, intensities); });
+}
+
+Polarizer::Polarizer(std::string id, std::string backend_name, DeviceTiming timing,
+                     std::unique_ptr<PolarizerBackend> backend)
+    : Device(std::move(id), DeviceKind::Polarizer, std::move(backend_name), timing),
+      backend_(std::move(backend)) {}
+
+Status Polarizer::moveTo(Polarization target) {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  Status st = guarded("move", [&] { return backend_->moveTo(target); });
+  if (st) commanded_.store(target);
+  return st;
+}
+
+Result<PolarizerReading> Polarizer::read() {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  PolarizerReading reading;
+  Status st = guarded("read", [&]() -> Status {
+    auto r = backend_->read();
+    if (!r) return std::move(r).error();
+    reading = r.value();
+    return {};
+  });
+  if (!st) return std::move(st).error();
+  return reading;
+}
+
+TriggerOutput::TriggerOutput(std::string id, std::string backend_name, DeviceTiming timing,
+                             std::unique_ptr<TriggerBackend> backend)
+    : Device(std::move(id), DeviceKind::Trigger, std::move(backend_name), timing),
+      backend_(std::move(backend)) {}
+
+Result<TimeNs> TriggerOutput::fire() {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  TimeNs t = 0;
+  Status st = guarded("fire", [&]() -> Status {
+    auto r = backend_->fire();
+    if (!r) return std::move(r).error();
+    t = r.value();
+    return {};
+  });
+  if (!st) return std::move(st).error();
+  return t;
+}
+
+}  // namespace polarig::drivers
