@@ -1,6 +1,7 @@
 // Runs takes on its own thread, on absolute deadlines of an injected Clock.
-// All waiting on devices happens in one place (Sequencer::waitFor), each wait
-// bounded by the device's timeout from config.
+// All waiting on devices happens in one place (a private waitFor in
+// sequencer.cpp), each wait bounded by the device's timeout from config and
+// woken by stop requests.
 // Thread-safety: thread-safe (public methods may be called from any thread;
 // observer callbacks arrive on the sequencer thread).
 #pragma once
@@ -27,9 +28,20 @@ enum class RetryScope { Shot, Take };
 struct SequencerOptions {
   RetryScope retry_scope = RetryScope::Shot;
   int max_retries = 3;                          // re-shoots per take before it fails
-  TimeNs frame_timeout_ns = 200 * kMillisecond; // beyond the expected frame time
+  // How long a frame may be late beyond its expected read-out end, for a
+  // camera whose DeviceTiming.timeout_ns is 0 (otherwise that timeout rules).
+  TimeNs frame_timeout_ns = 200 * kMillisecond;
   TimeNs poll_interval_ns = 200 * kMicrosecond; // polarizer in-position polling
   std::size_t frame_inbox = 64;                 // bounded; overflow drops, counted
+  // A frame belongs to a shot when its timestamp (start of exposure) lies in
+  // [trigger, trigger + trigger_to_exposure + exposure + this].
+  TimeNs timestamp_tolerance_ns = 1 * kMillisecond;
+  // Setup and trigger waits sleep until this long before their deadline and
+  // spin the rest: a loaded 2-core VM wakes sleepers up to milliseconds late.
+  TimeNs spin_lead_ns = 1 * kMillisecond;
+  // SCHED_FIFO priority of the take thread, best effort (0: normal
+  // scheduling). Without the privilege it runs normally and says so once.
+  int realtime_priority = 20;
 };
 
 enum class TakeStatus { Complete, Failed, Aborted, Interrupted };

@@ -1,0 +1,846 @@
+#include "polarig/sequencer/sequencer.h"
+
+#include <pthread.h>
+#include <sched.h>
+
+#include <algorithm>
+#include <cstring>
+#include <deque>
+#include <functional>
+#include <utility>
+
+#include <spdlog/spdlog.h>
+
+namespace polarig::sequencer {
+
+std::string toString(TakeStatus s) {
+  switch (s) {
+    case TakeStatus::Complete: return "complete";
+    case TakeStatus::Failed: return "failed";
+    case TakeStatus::Aborted: return "aborted";
+    case TakeStatus::Interrupted: return "interrupted";
+  }
+  return "failed";
+}
+
+namespace {
+
+class NullObserver final : public TakeObserver {
+ public:
+  void onTakeStarted(const Plan&, TimeNs) override {}
+  void onShotCaptured(ShotCapture&&) override {}
+  void onShotFailed(int, int, const Error&) override {}
+  void onTakeEnded(const TakeOutcome&) override {}
+};
+
+std::string shotName(const ShotSpec& spec, int index) {
+  return "shot " + std::to_string(index) + " (" + spec.pattern.name() + "/" +
+         toString(spec.polarization) + ")";
+}
+
+// A device error as the take reports it: always naming the device.
+Error fromDevice(const drivers::Device& device, Error e) {
+  if (e.device.empty()) e.device = device.id();
+  if (e.reason.empty()) e.reason = "device_error";
+  return e;
+}
+
+}  // namespace
+
+struct Sequencer::Impl {
+  Impl(drivers::Rig& r, Clock& c, SequencerOptions o);
+
+  // What wakes a wait besides its own condition.
+  enum class StopMask {
+    Any,        // every stop request (setup and trigger waits)
+    Immediate,  // Abort and Interrupt only (frame collection: AfterShot lets it finish)
+    None,       // nothing (the short collection after a stop)
+  };
+  enum class Wake { Ready, Deadline, Stop };
+
+  // Per camera, fixed for a take (from its model, read before the burst).
+  struct CameraTiming {
+    drivers::Camera* camera = nullptr;
+    TimeNs window_ns = 0;    // trigger .. trigger + this holds the frame's timestamp
+    TimeNs readout_ns = 0;   // trigger .. trigger + this: frame expected in host memory
+    TimeNs timeout_ns = 0;   // how long after that the frame may still come
+  };
+
+  struct Work {
+    PlannedShot shot;
+    int attempt = 0;
+    std::optional<TimeNs> planned_offset_ns;  // set for the plan's own first attempts
+  };
+
+  // A shot whose trigger has fired and whose frames are being collected.
+  struct InFlight {
+    Work work;
+    TimeNs deadline_ns = 0;        // when the trigger should have fired
+    TimeNs trigger_ns = 0;         // when it fired
+    TimeNs exposure_end_ns = 0;    // latest camera exposure end
+    TimeNs readout_end_ns = 0;     // latest expected frame arrival
+    TimeNs collect_deadline_ns = 0;
+    std::vector<drivers::Frame> frames;  // rig camera order
+    std::vector<char> have;
+    std::optional<Error> error;
+    bool retryable = true;
+    bool discard = false;  // superseded by a take restart: frames are dropped quietly
+
+    bool complete() const {
+      return std::all_of(have.begin(), have.end(), [](char h) { return h != 0; });
+    }
+  };
+
+  // State of the take in progress; touched only by the take thread.
+  struct Take {
+    TakeRequest request;
+    TakeObserver* observer = nullptr;
+    Latencies lat;
+    Plan plan;
+    std::vector<CameraTiming> cams;
+    std::deque<Work> queue;
+    std::deque<InFlight> inflight;
+    std::optional<Polarization> polarizer;  // known position; nullopt forces a move
+    std::optional<TimeNs> last_trigger_ns;
+    TimeNs started_ns = 0;
+    int retries = 0;
+    int take_attempt = 0;
+    std::optional<Error> failure;  // ends the take Failed
+    std::vector<char> captured;    // per protocol index
+    std::vector<double> trigger_error_us;
+  };
+
+  // --- the one place the sequencer blocks -------------------------------
+  Wake waitFor(TimeNs deadline, const std::function<bool()>& ready, const char* what,
+               StopMask mask, TimeNs poll_ns = 0);
+  bool stopHits(StopMask mask) const;  // mutex held
+  StopRequest stopKind() const;
+
+  // --- frames -----------------------------------------------------------
+  void onFrame(drivers::Frame&& frame);
+  void drain(Take& t);
+  void match(Take& t, drivers::Frame&& frame);
+  void failFrame(Take& t, InFlight& s, std::size_t cam, const char* reason, const char* what);
+
+  // --- the take ---------------------------------------------------------
+  void runTake(Take& t);
+  bool prepare(Take& t);
+  bool checkDevices(Take& t);
+  enum class Shoot { Fired, Failed, Stopped };
+  Shoot shoot(Take& t, const Work& w);
+  enum class Collect { Normal, Brief };
+  void collectFront(Take& t, Collect mode);
+  void finalize(Take& t, InFlight&& s);
+  void shotFailed(Take& t, const Work& w, Error e, bool retryable);
+  void restartTake(Take& t);
+  void endTake(Take& t);
+  void raisePriority();  // on the take thread
+
+  drivers::Rig& rig;
+  Clock& clock;
+  SequencerOptions options;
+  std::vector<drivers::Camera*> cameras;  // rig order
+  std::vector<drivers::Device*> devices;
+  NullObserver null_observer;
+
+  // Shared between threads, under mutex (cv wakes waits on frames and stops).
+  mutable std::mutex mutex;
+  std::condition_variable cv;
+  bool started = false;
+  bool accepting = false;  // a take collects frames
+  StopRequest stop = StopRequest::None;
+  std::vector<drivers::Frame> inbox;  // bounded by options.frame_inbox
+  std::atomic<bool> busy{false};
+
+  std::mutex control_mutex;  // serialises start/startTake/shutdown
+  std::thread thread;
+
+  std::atomic<std::uint64_t> frames_dropped{0};
+  std::atomic<std::uint64_t> frames_unexpected{0};
+  std::atomic<std::uint64_t> shots_retaken{0};
+  mutable std::mutex counters_mutex;
+  std::vector<double> last_trigger_error_us;
+
+  std::vector<drivers::Frame> drained;  // take thread's side of the inbox swap
+  bool warned_priority = false;          // take threads run one at a time
+};
+
+Sequencer::Impl::Impl(drivers::Rig& r, Clock& c, SequencerOptions o)
+    : rig(r), clock(c), options(o), cameras(r.cameras()), devices(r.all()) {
+  options.frame_inbox = std::max<std::size_t>(options.frame_inbox, 1);
+  // Both sides of the swap keep their capacity, so frames never allocate.
+  inbox.reserve(options.frame_inbox);
+  drained.reserve(options.frame_inbox);
+}
+
+// ---------------------------------------------------------------------------
+// Waiting
+
+bool Sequencer::Impl::stopHits(StopMask mask) const {
+  switch (mask) {
+    case StopMask::Any: return stop != StopRequest::None;
+    case StopMask::Immediate: return stop == StopRequest::Abort || stop == StopRequest::Interrupt;
+    case StopMask::None: return false;
+  }
+  return false;
+}
+
+StopRequest Sequencer::Impl::stopKind() const {
+  std::lock_guard lock(mutex);
+  return stop;
+}
+
+// Blocks until `ready`, `deadline` (clock time) or a stop request in `mask`.
+// An empty `ready` waits for the deadline itself, precisely (see below).
+// With poll_ns == 0, `ready` runs with
+// `mutex` held, woken by frame arrivals; it must only look at the inbox. With
+// poll_ns > 0 it runs unlocked every poll_ns, so it may talk to a device
+// without stalling the cameras' sinks.
+Sequencer::Impl::Wake Sequencer::Impl::waitFor(TimeNs deadline, const std::function<bool()>& ready,
+                                               const char* what, StopMask mask, TimeNs poll_ns) {
+  if (!ready) {
+    // A pure deadline (setup, trigger): sleep until spin_lead before it, then
+    // wait in slices short enough that the clock spins them, so a late
+    // wake-up from the sleep costs nothing.
+    constexpr TimeNs kSpinSlice = 50 * kMicrosecond;
+    std::unique_lock lock(mutex);
+    const auto stopped = [&] { return stopHits(mask); };
+    TimeNs now = clock.now();
+    if (deadline - now > options.spin_lead_ns &&
+        clock.waitUntil(lock, cv, deadline - options.spin_lead_ns, stopped)) {
+      return Wake::Stop;
+    }
+    while ((now = clock.now()) < deadline) {
+      if (clock.waitUntil(lock, cv, std::min(deadline, now + kSpinSlice), stopped)) return Wake::Stop;
+    }
+    return stopped() ? Wake::Stop : Wake::Deadline;
+  }
+  if (poll_ns <= 0) {
+    std::unique_lock lock(mutex);
+    bool stopped = false;
+    const bool done = clock.waitUntil(lock, cv, deadline, [&] {
+      if (stopHits(mask)) {
+        stopped = true;
+        return true;
+      }
+      return ready();
+    });
+    if (stopped) return Wake::Stop;
+    if (done) return Wake::Ready;
+    spdlog::trace("sequencer: deadline reached waiting for {}", what);
+    return Wake::Deadline;
+  }
+  for (;;) {
+    {
+      std::lock_guard lock(mutex);
+      if (stopHits(mask)) return Wake::Stop;
+    }
+    if (ready()) return Wake::Ready;
+    const TimeNs now = clock.now();
+    if (now >= deadline) {
+      spdlog::trace("sequencer: deadline reached waiting for {}", what);
+      return Wake::Deadline;
+    }
+    std::unique_lock lock(mutex);
+    clock.waitUntil(lock, cv, std::min(deadline, now + poll_ns), [&] { return stopHits(mask); });
+  }
+}
+
+// ---------------------------------------------------------------------------
+// Frames
+
+void Sequencer::Impl::onFrame(drivers::Frame&& frame) {
+  drivers::Frame rejected;  // released after the lock
+  {
+    std::lock_guard lock(mutex);
+    if (!accepting) {
+      frames_unexpected.fetch_add(1);
+      rejected = std::move(frame);
+    } else if (inbox.size() >= options.frame_inbox) {
+      frames_dropped.fetch_add(1);
+      rejected = std::move(frame);
+    } else {
+      inbox.push_back(std::move(frame));
+      cv.notify_all();
+    }
+  }
+}
+
+void Sequencer::Impl::drain(Take& t) {
+  {
+    std::lock_guard lock(mutex);
+    if (inbox.empty()) return;
+    std::swap(inbox, drained);
+  }
+  for (drivers::Frame& frame : drained) match(t, std::move(frame));
+  drained.clear();
+}
+
+void Sequencer::Impl::failFrame(Take& t, InFlight& s, std::size_t cam, const char* reason,
+                                const char* what) {
+  (void)t;
+  frames_dropped.fetch_add(1);
+  if (s.error) return;  // the first failure names the shot's cause
+  const drivers::Camera& camera = *cameras[cam];
+  if (camera.state() == drivers::DeviceState::Disconnected) {
+    s.error = deviceError(camera.id(), "disconnected",
+                          "Camera " + camera.id() + " is disconnected; reconnect it.");
+    s.retryable = false;
+    return;
+  }
+  s.error = deviceError(camera.id(), reason,
+                        "Camera " + camera.id() + " " + what + " for " +
+                            shotName(s.work.shot.spec, s.work.shot.index) + ".");
+}
+
+// Matches one frame to an in-flight shot by its camera and timestamp. A
+// camera delivers in order, so a frame for a later shot proves that the
+// earlier shots still waiting for this camera lost theirs.
+void Sequencer::Impl::match(Take& t, drivers::Frame&& frame) {
+  std::size_t cam = cameras.size();
+  for (std::size_t c = 0; c < cameras.size(); ++c) {
+    if (cameras[c]->id() == frame.camera) {
+      cam = c;
+      break;
+    }
+  }
+  if (cam == cameras.size()) {
+    frames_unexpected.fetch_add(1);
+    return;
+  }
+  const TimeNs ts = frame.timestamp_ns;
+  for (std::size_t i = 0; i < t.inflight.size(); ++i) {
+    InFlight& s = t.inflight[i];
+    if (s.have[cam]) continue;
+    if (ts < s.trigger_ns || ts > s.trigger_ns + t.cams[cam].window_ns) continue;
+    for (std::size_t j = 0; j < i; ++j) {
+      InFlight& older = t.inflight[j];
+      if (!older.have[cam]) {
+        older.have[cam] = 1;  // accounted for: lost
+        failFrame(t, older, cam, "frame_dropped", "delivered no frame");
+      }
+    }
+    s.have[cam] = 1;
+    if (frame.status != drivers::FrameStatus::Ok) {
+      failFrame(t, s, cam, "frame_corrupt", "delivered a corrupt frame");
+    } else {
+      s.frames[cam] = std::move(frame);
+    }
+    return;
+  }
+  // Past the window of the oldest shot still waiting for this camera and
+  // before the next trigger: that shot's frame, exposed too late.
+  for (std::size_t i = 0; i < t.inflight.size(); ++i) {
+    InFlight& s = t.inflight[i];
+    if (s.have[cam]) continue;
+    const bool before_next = i + 1 == t.inflight.size() || ts < t.inflight[i + 1].trigger_ns;
+    if (ts > s.trigger_ns + t.cams[cam].window_ns && before_next) {
+      s.have[cam] = 1;
+      failFrame(t, s, cam, "frame_late", "exposed late");
+      return;
+    }
+    break;
+  }
+  frames_unexpected.fetch_add(1);
+}
+
+// ---------------------------------------------------------------------------
+// The take
+
+bool Sequencer::Impl::checkDevices(Take& t) {
+  for (drivers::Device* device : devices) {
+    switch (device->state()) {
+      case drivers::DeviceState::Ok: break;
+      case drivers::DeviceState::Disconnected:
+        t.failure = deviceError(device->id(), "disconnected",
+                                toString(device->kind()) + " " + device->id() +
+                                    " is disconnected; reconnect it.");
+        return false;
+      case drivers::DeviceState::Closed:
+        t.failure = deviceError(device->id(), "not_open",
+                                toString(device->kind()) + " " + device->id() + " is not open.");
+        return false;
+      case drivers::DeviceState::Fault: {
+        // A failed command left it in Fault; recover() is the one way out.
+        Status st = device->recover();
+        if (!st) {
+          t.failure = fromDevice(*device, std::move(st).error());
+          return false;
+        }
+        break;
+      }
+    }
+  }
+  return true;
+}
+
+bool Sequencer::Impl::prepare(Take& t) {
+  t.lat = latenciesOf(rig);
+  t.cams.clear();
+  for (drivers::Camera* camera : cameras) {
+    const drivers::CameraModel m = camera->model();
+    CameraTiming ct;
+    ct.camera = camera;
+    ct.window_ns = m.trigger_to_exposure_ns + m.exposure_ns + options.timestamp_tolerance_ns;
+    ct.readout_ns = m.trigger_to_exposure_ns + m.exposure_ns + m.readout_ns;
+    ct.timeout_ns = camera->timing().timeout_ns > 0 ? camera->timing().timeout_ns
+                                                    : options.frame_timeout_ns;
+    t.cams.push_back(ct);
+  }
+  const Polarization current = rig.polarizer().commanded();
+  t.plan = makePlan(t.request.protocol, t.lat, current, t.request.keep_order);
+  t.captured.assign(t.request.protocol.shots.size(), 0);
+  t.trigger_error_us.reserve(t.request.protocol.shots.size() *
+                             static_cast<std::size_t>(1 + std::max(0, options.max_retries)));
+  for (const PlannedShot& shot : t.plan.shots) t.queue.push_back({shot, 0, shot.trigger_offset_ns});
+
+  if (!checkDevices(t)) return false;
+  // Heavy per-take work (a sim camera renders its patterns) happens here,
+  // before the timed burst.
+  drivers::TakeContext ctx;
+  for (const ShotSpec& spec : t.request.protocol.shots) ctx.patterns.push_back(spec.pattern);
+  ctx.leds = rig.leds();
+  for (drivers::Camera* camera : cameras) {
+    Status st = camera->prepareTake(ctx);
+    if (!st) {
+      t.failure = fromDevice(*camera, std::move(st).error());
+      return false;
+    }
+  }
+  // Start from the commanded state only if the polarizer confirms it.
+  Result<drivers::PolarizerReading> reading = rig.polarizer().read();
+  if (!reading) {
+    t.failure = fromDevice(rig.polarizer(), std::move(reading).error());
+    return false;
+  }
+  if (reading->in_position && reading->target == current) t.polarizer = current;
+  return true;
+}
+
+Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
+  const ShotSpec& spec = w.shot.spec;
+  const bool moves = !t.polarizer || *t.polarizer != spec.polarization;
+  // Re-timed from the last actual trigger by the planner's own rules.
+  const StepTiming step = stepTiming(t.lat, t.last_trigger_ns ? &w.shot : nullptr,
+                                     t.last_trigger_ns.value_or(0), moves, t.started_ns);
+  if (waitFor(step.setup_ns, {}, "shot setup", StopMask::Any) == Wake::Stop) return Shoot::Stopped;
+
+  drivers::Light& light = rig.light();
+  Status st = light.setPattern(spec.pattern);
+  if (!st) {
+    shotFailed(t, w, fromDevice(light, std::move(st).error()),
+               light.state() != drivers::DeviceState::Disconnected);
+    return Shoot::Failed;
+  }
+  // Settling counts from when the command was accepted.
+  TimeNs ready_ns = clock.now() + t.lat.light_settle_ns;
+  if (moves) {
+    drivers::Polarizer& polarizer = rig.polarizer();
+    t.polarizer.reset();  // unknown until it reports in position
+    st = polarizer.moveTo(spec.polarization);
+    if (!st) {
+      shotFailed(t, w, fromDevice(polarizer, std::move(st).error()),
+                 polarizer.state() != drivers::DeviceState::Disconnected);
+      return Shoot::Failed;
+    }
+    const TimeNs moved_ns = clock.now();
+    ready_ns = std::max(ready_ns, moved_ns + t.lat.polarizer_switch_ns);
+    // The trigger waits for the nominal switch time anyway, so polling
+    // starts there (no reads, no spinning while it moves).
+    if (waitFor(moved_ns + t.lat.polarizer_switch_ns, {}, "polarizer switch", StopMask::Any) ==
+        Wake::Stop) {
+      return Shoot::Stopped;
+    }
+    std::optional<Error> read_error;
+    const Wake wake = waitFor(
+        moved_ns + t.lat.polarizer_switch_ns + polarizer.timing().timeout_ns,
+        [&] {
+          Result<drivers::PolarizerReading> r = polarizer.read();
+          if (!r) {
+            read_error = std::move(r).error();
+            return true;
+          }
+          return r->in_position && r->target == spec.polarization;
+        },
+        "polarizer in position", StopMask::Any, options.poll_interval_ns);
+    if (wake == Wake::Stop) return Shoot::Stopped;
+    if (read_error) {
+      shotFailed(t, w, fromDevice(polarizer, std::move(*read_error)),
+                 polarizer.state() != drivers::DeviceState::Disconnected);
+      return Shoot::Failed;
+    }
+    if (wake == Wake::Deadline) {
+      shotFailed(t, w,
+                 deviceError(polarizer.id(), "not_in_position",
+                             "Polarizer " + polarizer.id() + " did not reach " +
+                                 toString(spec.polarization) + " in time; check it for a jam."),
+                 true);
+      return Shoot::Failed;
+    }
+    t.polarizer = spec.polarization;
+  }
+
+  InFlight s;
+  s.work = w;
+  s.deadline_ns = std::max(step.trigger_ns, ready_ns - t.lat.trigger_to_exposure_ns);
+  s.frames.resize(cameras.size());
+  s.have.assign(cameras.size(), 0);
+  if (waitFor(s.deadline_ns, {}, "trigger deadline", StopMask::Any) == Wake::Stop) {
+    return Shoot::Stopped;
+  }
+  drivers::TriggerOutput& trigger = rig.trigger();
+  Result<TimeNs> fired = trigger.fire();
+  if (!fired) {
+    shotFailed(t, w, fromDevice(trigger, std::move(fired).error()),
+               trigger.state() != drivers::DeviceState::Disconnected);
+    return Shoot::Failed;
+  }
+  s.trigger_ns = *fired;
+  t.last_trigger_ns = s.trigger_ns;
+  t.trigger_error_us.push_back(static_cast<double>(s.trigger_ns - s.deadline_ns) / 1e3);
+  TimeNs last_deadline = s.trigger_ns;
+  for (const CameraTiming& ct : t.cams) {
+    s.exposure_end_ns = std::max(s.exposure_end_ns,
+                                 s.trigger_ns + ct.window_ns - options.timestamp_tolerance_ns);
+    s.readout_end_ns = std::max(s.readout_end_ns, s.trigger_ns + ct.readout_ns);
+    last_deadline = std::max(last_deadline, s.trigger_ns + ct.readout_ns + ct.timeout_ns);
+  }
+  s.collect_deadline_ns = last_deadline;
+  t.inflight.push_back(std::move(s));
+  return Shoot::Fired;
+}
+
+// Collects the oldest in-flight shot's frames and hands it on. Normal: until
+// its deadline (read-out end + camera timeout), cut short by Abort/Interrupt.
+// Brief (after a stop): only until its expected read-out end + tolerance.
+void Sequencer::Impl::collectFront(Take& t, Collect mode) {
+  InFlight& s = t.inflight.front();
+  const TimeNs brief_deadline = s.readout_end_ns + options.timestamp_tolerance_ns;
+  TimeNs deadline = mode == Collect::Brief ? brief_deadline : s.collect_deadline_ns;
+  StopMask mask = mode == Collect::Brief ? StopMask::None : StopMask::Immediate;
+  for (;;) {
+    drain(t);
+    if (s.error || s.complete()) break;
+    const Wake wake = waitFor(deadline, [this] { return !inbox.empty(); }, "frames", mask);
+    if (wake == Wake::Stop) {
+      mode = Collect::Brief;
+      deadline = std::min(deadline, brief_deadline);
+      mask = StopMask::None;
+      continue;
+    }
+    if (wake == Wake::Deadline) {
+      drain(t);
+      if (s.error || s.complete()) break;
+      if (s.discard) break;  // superseded: nothing to report or count
+      if (mode == Collect::Brief) {
+        // Frames still to come will count as unexpected when they arrive.
+        s.error = makeError(ErrorCode::NotAllowed, "cancelled",
+                            shotName(s.work.shot.spec, s.work.shot.index) +
+                                " was cancelled: the take stopped before its frames arrived.");
+        s.retryable = false;
+        break;
+      }
+      for (std::size_t c = 0; c < s.have.size(); ++c) {
+        if (!s.have[c]) {
+          s.have[c] = 1;
+          failFrame(t, s, c, "frame_dropped", "delivered no frame in time");
+        }
+      }
+      break;
+    }
+  }
+  InFlight done = std::move(t.inflight.front());
+  t.inflight.pop_front();
+  finalize(t, std::move(done));
+}
+
+void Sequencer::Impl::finalize(Take& t, InFlight&& s) {
+  if (s.discard) return;
+  if (s.error) {
+    shotFailed(t, s.work, std::move(*s.error), s.retryable);
+    return;
+  }
+  ShotCapture shot;
+  shot.index = s.work.shot.index;
+  shot.spec = s.work.shot.spec;
+  shot.attempt = s.work.attempt;
+  shot.planned_offset_ns = s.work.planned_offset_ns.value_or(s.deadline_ns - t.started_ns);
+  shot.trigger_deadline_ns = s.deadline_ns;
+  shot.trigger_ns = s.trigger_ns;
+  shot.take_start_ns = t.started_ns;
+  if (!s.frames.empty()) {
+    auto [lo, hi] = std::minmax_element(
+        s.frames.begin(), s.frames.end(),
+        [](const drivers::Frame& a, const drivers::Frame& b) { return a.timestamp_ns < b.timestamp_ns; });
+    shot.skew_ns = hi->timestamp_ns - lo->timestamp_ns;
+  }
+  shot.frames = std::move(s.frames);
+  t.captured[static_cast<std::size_t>(shot.index)] = 1;
+  spdlog::debug("sequencer: {} captured, trigger error {} us", shotName(shot.spec, shot.index),
+                (shot.trigger_ns - shot.trigger_deadline_ns) / kMicrosecond);
+  t.observer->onShotCaptured(std::move(shot));
+}
+
+void Sequencer::Impl::shotFailed(Take& t, const Work& w, Error e, bool retryable) {
+  spdlog::warn("sequencer: take {}: {} attempt {} failed: {} ({})", t.request.take_id,
+               shotName(w.shot.spec, w.shot.index), w.attempt, e.message, e.reason);
+  t.observer->onShotFailed(w.shot.index, w.attempt, e);
+  if (t.failure) return;
+  if (!retryable) {
+    if (e.reason != "cancelled") t.failure = std::move(e);
+    return;
+  }
+  if (stopKind() != StopRequest::None) return;  // no re-shoots once stopping
+  if (t.retries >= options.max_retries) {
+    t.failure = std::move(e);
+    return;
+  }
+  ++t.retries;
+  shots_retaken.fetch_add(1);
+  if (options.retry_scope == RetryScope::Shot) {
+    Work again = w;
+    again.attempt = w.attempt + 1;
+    again.planned_offset_ns.reset();
+    t.queue.push_front(again);
+  } else {
+    restartTake(t);
+  }
+}
+
+// RetryScope::Take: every shot again, planned from where the polarizer is.
+void Sequencer::Impl::restartTake(Take& t) {
+  ++t.take_attempt;
+  for (InFlight& s : t.inflight) s.discard = true;
+  t.queue.clear();
+  std::fill(t.captured.begin(), t.captured.end(), 0);
+  const Plan again = makePlan(t.request.protocol, t.lat,
+                              t.polarizer.value_or(rig.polarizer().commanded()),
+                              t.request.keep_order);
+  for (const PlannedShot& shot : again.shots) t.queue.push_back({shot, t.take_attempt, {}});
+}
+
+void Sequencer::Impl::raisePriority() {
+  if (options.realtime_priority <= 0) return;
+  sched_param param{};
+  param.sched_priority = options.realtime_priority;
+  const int rc = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param);
+  if (rc != 0 && !warned_priority) {
+    warned_priority = true;
+    spdlog::info("sequencer: running without real-time priority ({}); trigger timing may jitter",
+                 std::strerror(rc));
+  }
+}
+
+void Sequencer::Impl::runTake(Take& t) {
+  raisePriority();
+  spdlog::info("sequencer: take {} ({}, {} shots) starting", t.request.take_id,
+               t.request.protocol.name, t.request.protocol.shots.size());
+  const bool prepared = prepare(t);
+  t.started_ns = clock.now();
+  t.observer->onTakeStarted(t.plan, t.started_ns);
+  if (prepared) {
+    for (;;) {
+      if (t.failure || stopKind() != StopRequest::None) break;
+      if (!t.queue.empty()) {
+        if (!checkDevices(t)) break;
+        const Work w = t.queue.front();
+        t.queue.pop_front();
+        const Shoot r = shoot(t, w);
+        if (r == Shoot::Stopped) break;
+        // Pipeline of two: collect the previous shot while this one exposes
+        // and the cameras read out.
+        while (t.inflight.size() > 1 && !t.failure) collectFront(t, Collect::Normal);
+      } else if (!t.inflight.empty()) {
+        collectFront(t, Collect::Normal);
+      } else {
+        break;
+      }
+    }
+  }
+  endTake(t);
+}
+
+void Sequencer::Impl::endTake(Take& t) {
+  const StopRequest stop_kind = stopKind();
+  if (!t.inflight.empty()) {
+    // AfterShot lets the shots in flight finish; anything else takes only
+    // the frames already on their way.
+    const bool finish = stop_kind == StopRequest::AfterShot && !t.failure;
+    if (!finish) {
+      // Never darken the light in the middle of an exposure.
+      waitFor(t.inflight.back().exposure_end_ns, {}, "exposure end", StopMask::None);
+      Status st = rig.light().safe();
+      (void)st;  // retried below
+    }
+    while (!t.inflight.empty()) collectFront(t, finish ? Collect::Normal : Collect::Brief);
+  }
+  const TimeNs ended_ns = clock.now();
+
+  drivers::Light& light = rig.light();
+  Status dark = light.safe();
+  if (!dark && light.state() == drivers::DeviceState::Fault && light.recover()) dark = light.safe();
+  if (!dark) spdlog::error("sequencer: light {} did not go dark: {}", light.id(), dark.error().message);
+
+  std::vector<drivers::Frame> leftover;
+  {
+    std::lock_guard lock(mutex);
+    accepting = false;
+    frames_unexpected.fetch_add(inbox.size());
+    leftover.swap(inbox);
+    inbox.reserve(options.frame_inbox);
+  }
+  leftover.clear();
+
+  TakeOutcome outcome;
+  outcome.plan = t.plan;
+  outcome.started_ns = t.started_ns;
+  outcome.ended_ns = ended_ns;
+  outcome.shots_retaken = t.retries;
+  const bool all = std::all_of(t.captured.begin(), t.captured.end(), [](char c) { return c != 0; });
+  if (t.failure) {
+    outcome.status = TakeStatus::Failed;
+    outcome.error = t.failure;
+  } else if (all && t.queue.empty()) {
+    outcome.status = TakeStatus::Complete;
+  } else {
+    outcome.status = stop_kind == StopRequest::Abort ? TakeStatus::Aborted : TakeStatus::Interrupted;
+  }
+  {
+    std::lock_guard lock(counters_mutex);
+    last_trigger_error_us = t.trigger_error_us;
+  }
+  spdlog::info("sequencer: take {} {} after {:.1f} ms (planned {:.1f} ms), {} re-shoots{}{}",
+               t.request.take_id, toString(outcome.status), nsToMs(ended_ns - t.started_ns),
+               nsToMs(t.plan.duration_ns), t.retries, outcome.error ? ": " : "",
+               outcome.error ? outcome.error->message : "");
+  t.observer->onTakeEnded(outcome);
+  {
+    std::lock_guard lock(mutex);
+    busy = false;
+    stop = StopRequest::None;
+  }
+  cv.notify_all();
+}
+
+// ---------------------------------------------------------------------------
+// Public interface
+
+Sequencer::Sequencer(drivers::Rig& rig, Clock& clock, SequencerOptions options)
+    : impl_(std::make_unique<Impl>(rig, clock, options)) {}
+
+Sequencer::~Sequencer() { shutdown(); }
+
+Status Sequencer::start() {
+  std::lock_guard control(impl_->control_mutex);
+  {
+    std::lock_guard lock(impl_->mutex);
+    if (impl_->started) return {};
+  }
+  Impl* impl = impl_.get();
+  for (std::size_t i = 0; i < impl->cameras.size(); ++i) {
+    Status st = impl->cameras[i]->start([impl](drivers::Frame&& f) { impl->onFrame(std::move(f)); });
+    if (!st) {
+      for (std::size_t j = 0; j < i; ++j) impl->cameras[j]->stop();
+      return fromDevice(*impl->cameras[i], std::move(st).error());
+    }
+  }
+  std::lock_guard lock(impl->mutex);
+  impl->started = true;
+  return {};
+}
+
+void Sequencer::shutdown() {
+  bool was_started = false;
+  {
+    std::lock_guard lock(impl_->mutex);
+    was_started = impl_->started;
+    impl_->started = false;  // no new takes from here on
+  }
+  requestStop(StopRequest::Interrupt);
+  std::lock_guard control(impl_->control_mutex);
+  if (impl_->thread.joinable()) impl_->thread.join();
+  if (!was_started) return;
+  for (drivers::Camera* camera : impl_->cameras) camera->stop();
+}
+
+Status Sequencer::startTake(TakeRequest request, TakeObserver* observer) {
+  if (request.protocol.shots.empty()) {
+    return paramError("protocol", "empty_protocol",
+                      "Protocol \"" + request.protocol.name + "\" has no shots.");
+  }
+  const auto refusal = [this]() -> std::optional<Error> {  // mutex held
+    if (!impl_->started) {
+      return makeError(ErrorCode::NotAllowed, "not_started", "The sequencer is not running.");
+    }
+    if (impl_->busy) {
+      return makeError(ErrorCode::NotAllowed, "busy",
+                       "A take is running; wait for it to end or queue the next one.");
+    }
+    return std::nullopt;
+  };
+  {
+    // Refuse before taking control_mutex: an observer callback calling this
+    // on the take thread must not wait for a shutdown that is joining it.
+    std::lock_guard lock(impl_->mutex);
+    if (auto e = refusal()) return std::move(*e);
+  }
+  std::lock_guard control(impl_->control_mutex);
+  {
+    std::lock_guard lock(impl_->mutex);
+    if (auto e = refusal()) return std::move(*e);
+    impl_->busy = true;
+    impl_->stop = StopRequest::None;
+    impl_->accepting = true;
+    impl_->inbox.clear();
+  }
+  // The previous take's thread has finished its last callback (busy was
+  // false), so this join does not wait for anything that matters.
+  if (impl_->thread.joinable()) impl_->thread.join();
+  Impl* impl = impl_.get();
+  TakeObserver* obs = observer ? observer : &impl->null_observer;
+  impl_->thread = std::thread([impl, obs, req = std::move(request)]() mutable {
+    Impl::Take take;
+    take.request = std::move(req);
+    take.observer = obs;
+    impl->runTake(take);
+  });
+  return {};
+}
+
+void Sequencer::requestStop(StopRequest kind) {
+  if (kind == StopRequest::None) return;
+  {
+    std::lock_guard lock(impl_->mutex);
+    if (!impl_->busy) return;
+    // A stop-now request overrides "after the shot"; the first stop-now wins.
+    if (impl_->stop == StopRequest::None ||
+        (impl_->stop == StopRequest::AfterShot && kind != StopRequest::AfterShot)) {
+      impl_->stop = kind;
+    }
+  }
+  impl_->cv.notify_all();
+}
+
+bool Sequencer::busy() const { return impl_->busy.load(); }
+
+bool Sequencer::waitIdle(TimeNs deadline) {
+  std::unique_lock lock(impl_->mutex);
+  return impl_->clock.waitUntil(lock, impl_->cv, deadline, [this] { return !impl_->busy.load(); });
+}
+
+Plan Sequencer::preview(const CaptureProtocol& protocol, bool keep_order) const {
+  return makePlan(protocol, latenciesOf(impl_->rig), impl_->rig.polarizer().commanded(),
+                  keep_order);
+}
+
+SequencerCounters Sequencer::counters() const {
+  SequencerCounters c;
+  c.frames_dropped = impl_->frames_dropped.load();
+  c.frames_unexpected = impl_->frames_unexpected.load();
+  c.shots_retaken = impl_->shots_retaken.load();
+  std::lock_guard lock(impl_->counters_mutex);
+  c.trigger_error_us = impl_->last_trigger_error_us;
+  return c;
+}
+
+}  // namespace polarig::sequencer
