@@ -3,8 +3,33 @@
 // event buffers and the lock check; methods are registered by the daemon.
 // Thread-safety: thread-safe (publish() and Reply may be used from any thread;
 // handlers run on the server's I/O thread and must not block).
+//
+// Behaviour choices the protocol page leaves open (see docs in server.cpp too):
+// - Framing: a line may carry up to max_line_bytes bytes before its '\n' (a
+//   '\r' before the '\n' counts toward them and is stripped). More than that
+//   without a '\n' is answered with -32600 message_too_large and the
+//   connection is closed; the server never buffers more than max_line_bytes+1
+//   bytes of a line. Empty and whitespace-only lines are ignored.
+// - Built-in methods: events.subscribe {topics?} and events.unsubscribe
+//   {topics?} (an extension). A topic is a prefix of the event type; "" and
+//   "*" both mean every event and are reported as "". Absent topics = [""].
+//   Subscribing adds to the connection's topics; unsubscribe without topics
+//   removes them all. Both answer {subscribed: [...]} (the topics now held).
+// - events.dropped: sent to one connection, just before the next event it
+//   receives after its buffer overflowed: params {seq, time, time_ns, type:
+//   "events.dropped", count, last_seq}. It takes no new seq: `seq` and
+//   `last_seq` are the seq of the last event dropped, so the gap stays visible
+//   and seq never goes backwards. It is sent whatever the topics.
+// - A client that stops reading: its events are bounded by event_buffer; its
+//   responses are never dropped, but once more than max_pending_bytes of them
+//   wait to be written the connection is closed (slowClientsClosed()). Reading
+//   pauses while more than max_pending_bytes/2 are pending, so a client that
+//   pipelines requests is slowed down rather than cut off.
+// - Connections beyond max_connections get one -32001 error (reason
+//   too_many_connections, id null) and are closed (connectionsRefused()).
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 #include <functional>
 #include <memory>
@@ -17,12 +42,15 @@
 
 namespace polarig::protocol {
 
-// JSON-RPC error object for an Error (the one table of codes).
+// JSON-RPC error object for an Error (the one table of codes):
+// {code, message, data: {reason, field?, device?}}. Reentrant.
 nlohmann::json toRpcError(const Error& e);
 int rpcCode(ErrorCode c);
 
 // Answers one request exactly once, from any thread. Dropping the last copy
 // without answering sends an internal error, so no request goes unanswered.
+// Only the first answer counts; later ones are ignored (and logged).
+// For a notification the answer is discarded. Thread-safety: thread-safe.
 class Reply {
  public:
   virtual ~Reply() = default;
@@ -40,6 +68,7 @@ struct Call {
 using Handler = std::function<void(Call&)>;
 
 // Lock policy hook: given a mutating call's params, an error if it may not run.
+// Runs on the I/O thread just before the handler; must not block.
 using LockCheck = std::function<std::optional<Error>(const nlohmann::json& params)>;
 
 struct ServerOptions {
@@ -47,30 +76,42 @@ struct ServerOptions {
   std::size_t max_line_bytes = 1 << 20;   // longer: -32600 message_too_large, close
   std::size_t event_buffer = 1024;        // per connection; oldest dropped beyond
   std::size_t max_connections = 128;
+  std::size_t max_pending_bytes = 16 << 20;  // unwritten responses; beyond: close
 };
 
 class Server {
  public:
   explicit Server(ServerOptions options);
-  ~Server();
+  ~Server();  // stop()s
+  Server(const Server&) = delete;
+  Server& operator=(const Server&) = delete;
 
-  // `mutating`: subject to the lock (see PROTOCOL.md "lock").
+  // `mutating`: subject to the lock (see PROTOCOL.md "lock"). May be called
+  // at any time; re-registering a name replaces it. events.* are built in.
   void addMethod(const std::string& name, Handler handler, bool mutating);
+  // Set these two before start().
   void setLockCheck(LockCheck check);
-  // Called (on the I/O thread) when a connection closes.
+  // Called (on the I/O thread) when a connection closes, stop() included.
   void onDisconnect(std::function<void(std::uint64_t)> f);
 
-  // Binds the socket (mode 0660). Refuses when a live daemon answers on it;
-  // replaces a stale socket file. Creates the parent directory.
+  // Binds the socket (mode 0660). Refuses when a live daemon answers on it
+  // (NotAllowed, reason "socket_in_use"); replaces a stale socket file;
+  // refuses to remove anything that is not a socket. Creates the parent
+  // directory (0755).
   Status listen();
   void start();  // runs the I/O thread
-  void stop();   // closes all connections and joins
+  // Closes all connections, joins, unlinks the socket file. Idempotent. Not
+  // from a handler (it joins the I/O thread).
+  void stop();
 
-  // Sends {seq, time, type, ...fields} to every connection subscribed to a
-  // matching topic prefix. Never blocks on a slow client. Returns the seq.
+  // Sends {seq, time, time_ns, type, ...fields} to every connection subscribed
+  // to a matching topic prefix. Never blocks on a slow client. Returns the seq
+  // (global, from 1, +1 per call, whether or not anyone is subscribed).
   std::uint64_t publish(const std::string& type, nlohmann::json fields);
 
-  std::uint64_t eventsDropped() const;
+  std::uint64_t eventsDropped() const;      // over all connections, ever
+  std::uint64_t slowClientsClosed() const;  // closed for max_pending_bytes
+  std::uint64_t connectionsRefused() const; // beyond max_connections
   std::size_t connections() const;
   const std::string& socketPath() const;
 
