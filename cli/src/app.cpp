@@ -1,0 +1,489 @@
+#include "polarig/cli/app.h"
+
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <cctype>
+#include <csignal>
+#include <fstream>
+#include <functional>
+#include <iostream>
+#include <optional>
+#include <sstream>
+
+#include "context.h"
+#include "polarig/cli/format.h"
+#include "polarig/common/socket_path.h"
+
+namespace polarig::cli {
+
+using nlohmann::json;
+
+namespace {
+
+volatile std::sig_atomic_t gInterrupted = 0;
+
+extern "C" void onSigint(int) { gInterrupted = 1; }
+
+// No SA_RESTART: a blocking poll returns EINTR at once, and the client's
+// sliced waits notice the flag within kInterruptPoll in any case.
+void installSigintHandler() {
+  struct sigaction sa {};
+  sa.sa_handler = onSigint;
+  sigemptyset(&sa.sa_mask);
+  sa.sa_flags = 0;
+  sigaction(SIGINT, &sa, nullptr);
+}
+
+Millis secondsToMillis(double s) { return Millis(static_cast<Millis::rep>(s * 1000.0 + 0.5)); }
+
+bool allDigits(const std::string& s) {
+  return !s.empty() && s.size() < 19 &&
+         std::all_of(s.begin(), s.end(), [](unsigned char c) { return std::isdigit(c) != 0; });
+}
+
+std::string okOr(const json& result, const std::function<std::string(const json&)>& f) {
+  if (result.is_object() && result.empty()) return "ok\n";
+  return f(result);
+}
+
+}  // namespace
+
+int exitCodeFor(const CallResult& r) {
+  switch (r.status) {
+    case ClientStatus::kOk:
+      return kExitOk;
+    case ClientStatus::kRpcError:
+      // capture.wait says "timeout" as an error; to scripts it is a deadline.
+      return r.error.code == -32001 && r.error.reason() == "timeout" ? kExitTimeout : kExitRpcError;
+    case ClientStatus::kTimeout:
+      return kExitTimeout;
+    case ClientStatus::kConnectFailed:
+    case ClientStatus::kClosed:
+    case ClientStatus::kIoError:
+      return kExitNoDaemon;
+    case ClientStatus::kProtocolError:
+      return kExitRpcError;
+    case ClientStatus::kInterrupted:
+      return kExitInterrupted;
+  }
+  return kExitRpcError;
+}
+
+json withLockKey(json params, const std::string& lock_key) {
+  if (params.is_null()) params = json::object();
+  if (!lock_key.empty() && params.is_object() && !params.contains("lock_key"))
+    params["lock_key"] = lock_key;
+  return params;
+}
+
+// ---- Context -------------------------------------------------------------
+
+Context::Context(GlobalOptions options, std::ostream& out, std::ostream& err,
+                 const volatile std::sig_atomic_t* interrupt)
+    : options_(std::move(options)),
+      out_(out),
+      err_(err),
+      path_(resolveSocketPath(options_.socket)) {
+  client_.setInterruptFlag(interrupt);
+}
+
+Millis Context::callTimeout() const { return secondsToMillis(options_.timeout_s); }
+
+int Context::connect() {
+  if (client_.connected()) return kExitOk;
+  CallResult r = client_.connect(path_, callTimeout());
+  if (r.ok()) return kExitOk;
+  if (r.status == ClientStatus::kInterrupted) return kExitInterrupted;
+  err_ << "polarig: cannot connect to polarigd at " << path_ << ": " << r.detail
+       << "\npolarig: is the daemon running? Start it with `polarigd` (or `polarigd --socket "
+       << path_ << "`), or point polarig at it with --socket PATH or POLARIG_SOCKET.\n";
+  return kExitNoDaemon;
+}
+
+CallResult Context::rawCall(const std::string& method, const json& params, Millis timeout) {
+  return client_.call(method, withLockKey(params, options_.lock_key), timeout);
+}
+
+int Context::report(const CallResult& r, const std::string& method) {
+  const double secs = options_.timeout_s;
+  switch (r.status) {
+    case ClientStatus::kOk:
+      return kExitOk;
+    case ClientStatus::kRpcError:
+      err_ << formatRpcError(r.error) << "\n";
+      break;
+    case ClientStatus::kTimeout:
+      err_ << "polarig: no answer from polarigd at " << path_ << " to " << method << " within "
+           << secs << " s (raise --timeout if the rig is busy)\n";
+      break;
+    case ClientStatus::kClosed:
+    case ClientStatus::kIoError:
+      err_ << "polarig: lost the connection to polarigd at " << path_ << " during " << method
+           << ": " << r.detail << "\npolarig: did the daemon stop? Start it with `polarigd`.\n";
+      break;
+    case ClientStatus::kConnectFailed:
+      err_ << "polarig: cannot connect to polarigd at " << path_ << "\n";
+      break;
+    case ClientStatus::kProtocolError:
+      err_ << "polarig: " << path_ << " does not speak the polarig protocol: " << r.detail << "\n";
+      break;
+    case ClientStatus::kInterrupted:
+      err_ << "polarig: interrupted\n";
+      break;
+  }
+  return exitCodeFor(r);
+}
+
+int Context::call(const std::string& method, const json& params, json& result) {
+  return call(method, params, result, callTimeout());
+}
+
+int Context::call(const std::string& method, const json& params, json& result, Millis timeout) {
+  if (int rc = connect(); rc != kExitOk) return rc;
+  CallResult r = rawCall(method, params, timeout);
+  if (!r.ok()) return report(r, method);
+  result = std::move(r.result);
+  return kExitOk;
+}
+
+void Context::print(const json& result, const Formatter& human) {
+  if (options_.json) {
+    out_ << result.dump(-1, ' ', false, json::error_handler_t::replace) << "\n";
+  } else {
+    out_ << okOr(result, human);
+  }
+  out_.flush();
+}
+
+// ---- the command line ----------------------------------------------------
+
+int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
+  gInterrupted = 0;
+  installSigintHandler();
+
+  GlobalOptions opts;
+  CLI::App app{"polarig: drive polarigd, the light-stage capture daemon"};
+  app.name("polarig");
+  // Global options may follow the subcommand too: `polarig rig status --json`.
+  app.fallthrough();
+  app.require_subcommand(1);
+  app.footer(
+      "Exit codes: 0 ok; 1 the daemon returned an error (or the take did not complete); 2 usage;\n"
+      "3 cannot connect / daemon gone; 4 timeout; 130 Ctrl-C while waiting. See docs/cli.md.");
+  app.add_option("--socket", opts.socket,
+                 "daemon socket (default: $POLARIG_SOCKET, $XDG_RUNTIME_DIR/polarig/polarigd.sock, "
+                 "/run/polarig/polarigd.sock)");
+  app.add_flag("--json", opts.json, "print the raw result JSON, one line");
+  app.add_option("--timeout", opts.timeout_s,
+                 "seconds to wait for the daemon per call (default 10)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--lock-key", opts.lock_key, "lock key sent with every call (from `lock acquire`)")
+      ->envname("POLARIG_LOCK_KEY");
+
+  // Each leaf subcommand's callback installs the action to run once parsing
+  // has succeeded; the action sees all option values by reference.
+  std::function<int(Context&)> action;
+  auto simple = [&](CLI::App* sub, std::string method, std::function<json()> params,
+                    Formatter human) {
+    sub->callback([&action, method, params, human] {
+      action = [method, params, human](Context& ctx) {
+        json result;
+        if (int rc = ctx.call(method, params(), result); rc != kExitOk) return rc;
+        ctx.print(result, human);
+        return kExitOk;
+      };
+    });
+  };
+  auto none = [] { return json::object(); };
+
+  // rig
+  auto* rig = app.add_subcommand("rig", "the rig as a whole")->require_subcommand(1);
+  simple(rig->add_subcommand("info", "name, version, devices and protocols"), "rig.info", none,
+         formatRigInfo);
+  simple(rig->add_subcommand("status", "state, session, take in progress, counters"), "rig.status",
+         none, formatRigStatus);
+
+  // devices
+  auto* devices =
+      app.add_subcommand("devices", "cameras, lights, polarizers, triggers")->require_subcommand(1);
+  simple(devices->add_subcommand("list", "every device with its state"), "devices.list", none,
+         formatDevices);
+  std::string dev_id, dev_pattern, dev_state;
+  auto* dev_set =
+      devices->add_subcommand("set", "manual control for framing and focusing (no take running)");
+  dev_set->add_option("ID", dev_id, "device id")->required();
+  auto* dev_what = dev_set->add_option_group("setting", "exactly one of");
+  dev_what->add_option("--pattern", dev_pattern, "light pattern");
+  dev_what->add_option("--state", dev_state, "polarizer state")
+      ->check(CLI::IsMember({"cross", "parallel"}));
+  dev_what->require_option(1);
+  simple(
+      dev_set, "devices.set",
+      [&] {
+        json p = {{"id", dev_id}};
+        if (!dev_pattern.empty()) p["pattern"] = dev_pattern;
+        if (!dev_state.empty()) p["state"] = dev_state;
+        return p;
+      },
+      formatResult);
+
+  // session
+  auto* session =
+      app.add_subcommand("session", "capture sessions (one subject each)")->require_subcommand(1);
+  std::string subject, operator_name, notes, session_id, list_subject;
+  auto* s_open = session->add_subcommand("open", "open a session for a subject");
+  s_open->add_option("SUBJECT", subject, "subject name ([A-Za-z0-9._-], 1-64)")->required();
+  auto* op_opt = s_open->add_option("--operator", operator_name, "operator name");
+  auto* notes_opt = s_open->add_option("--notes", notes, "free text");
+  simple(
+      s_open, "session.open",
+      [&, op_opt, notes_opt] {
+        json p = {{"subject", subject}};
+        if (op_opt->count()) p["operator"] = operator_name;
+        if (notes_opt->count()) p["notes"] = notes;
+        return p;
+      },
+      formatResult);
+  simple(session->add_subcommand("close", "close the open session"), "session.close", none,
+         formatResult);
+  auto* s_get = session->add_subcommand("get", "a session's manifest (default: the open one)");
+  auto* sid_opt = s_get->add_option("ID", session_id, "session id");
+  simple(
+      s_get, "session.get",
+      [&, sid_opt] {
+        json p = json::object();
+        if (sid_opt->count()) p["session_id"] = session_id;
+        return p;
+      },
+      formatResult);
+  auto* s_list = session->add_subcommand("list", "sessions on disk");
+  auto* subj_opt = s_list->add_option("--subject", list_subject, "only this subject's");
+  simple(
+      s_list, "session.list",
+      [&, subj_opt] {
+        json p = json::object();
+        if (subj_opt->count()) p["subject"] = list_subject;
+        return p;
+      },
+      formatSessions);
+
+  // capture
+  auto* capture = app.add_subcommand("capture", "takes")->require_subcommand(1);
+  std::string expression, protocol, take_id;
+  bool wait = false, immediate = false;
+  double wait_timeout_s = 600.0;
+  auto* c_start = capture->add_subcommand("start", "start a take of an expression");
+  c_start->add_option("EXPRESSION", expression, "expression name ([A-Za-z0-9._-], 1-64)")
+      ->required();
+  auto* proto_opt =
+      c_start->add_option("--protocol", protocol, "capture protocol (default: the rig's)");
+  c_start->add_flag("--wait", wait, "follow the take's shots, then print its outcome");
+  c_start
+      ->add_option("--wait-timeout", wait_timeout_s,
+                   "with --wait: give up waiting after S seconds (default 600)")
+      ->check(CLI::PositiveNumber);
+  c_start->callback([&, proto_opt] {
+    action = [&, proto_opt](Context& ctx) {
+      json p = {{"expression", expression}};
+      if (proto_opt->count()) p["protocol"] = protocol;
+      if (wait) return runCaptureStartWait(ctx, p, wait_timeout_s, ::isatty(STDERR_FILENO) == 1);
+      json result;
+      if (int rc = ctx.call("capture.start", p, result); rc != kExitOk) return rc;
+      ctx.print(result, formatResult);
+      return kExitOk;
+    };
+  });
+
+  double take_timeout_s = 600.0;
+  auto* c_wait = capture->add_subcommand("wait", "wait for a take to end and print its outcome");
+  c_wait->add_option("TAKE_ID", take_id, "take id (from capture start)")->required();
+  c_wait->add_option("--timeout", take_timeout_s, "seconds to wait for the take (default 600)")
+      ->check(CLI::PositiveNumber);
+  c_wait->callback([&] {
+    action = [&](Context& ctx) {
+      json p = {{"take_id", take_id}, {"timeout_s", take_timeout_s}};
+      json result;
+      // The daemon holds the call for up to timeout_s; allow it the usual
+      // per-call margin on top to answer.
+      if (int rc = ctx.call("capture.wait", p, result,
+                            secondsToMillis(take_timeout_s) + ctx.callTimeout());
+          rc != kExitOk)
+        return rc;
+      return reportTakeOutcome(ctx, result, json());
+    };
+  });
+
+  auto* c_pause = capture->add_subcommand(
+      "pause", "pause after the take in progress (or now with --immediate)");
+  c_pause->add_flag("--immediate", immediate,
+                    "stop after the current shot; the take becomes interrupted");
+  simple(
+      c_pause, "capture.pause",
+      [&] {
+        return json{{"mode", immediate ? "immediate" : "deferred"}};
+      },
+      formatResult);
+  simple(capture->add_subcommand("resume", "resume after a pause"), "capture.resume", none,
+         formatResult);
+  simple(capture->add_subcommand("abort", "stop now; the take becomes aborted, the queue stops"),
+         "capture.abort", none, formatResult);
+
+  // queue
+  auto* queue = app.add_subcommand("queue", "scripted capture sequences, kept in the daemon")
+                    ->require_subcommand(1);
+  std::vector<std::string> q_expressions;
+  std::string q_protocol, q_prompt, q_file, item_id;
+  bool q_hold = false, q_front = false;
+  int q_position = 0;
+  auto* q_add = queue->add_subcommand("add", "add expressions to the queue");
+  auto* qe_opt = q_add->add_option("EXPRESSION", q_expressions, "expressions, one item each");
+  auto* qp_opt = q_add->add_option("--protocol", q_protocol, "capture protocol for these items");
+  auto* qh_opt = q_add->add_flag("--hold", q_hold, "wait for `queue continue` before each item");
+  auto* qpr_opt =
+      q_add->add_option("--prompt", q_prompt, "what the operator tells the subject at the hold");
+  auto* qf_opt =
+      q_add
+          ->add_option("--file", q_file,
+                       "items from a JSON file: [{expression, protocol?, hold?, prompt?}]")
+          ->check(CLI::ExistingFile);
+  auto* qfront_opt = q_add->add_flag("--front", q_front, "add at the front");
+  auto* qpos_opt = q_add->add_option("--position", q_position, "add at this index")
+                       ->check(CLI::NonNegativeNumber);
+  qpr_opt->needs(qh_opt);
+  qfront_opt->excludes(qpos_opt);
+  qf_opt->excludes(qe_opt)->excludes(qp_opt)->excludes(qh_opt)->excludes(qpr_opt);
+  q_add->callback([&, qf_opt, qe_opt, qp_opt, qpos_opt] {
+    if (!qf_opt->count() && !qe_opt->count()) throw CLI::RequiredError("EXPRESSION or --file");
+    action = [&, qf_opt, qp_opt, qpos_opt](Context& ctx) {
+      json items = json::array();
+      if (qf_opt->count()) {
+        std::ifstream in(q_file);
+        json doc = json::parse(in, nullptr, false);
+        if (doc.is_object() && doc.contains("items")) doc = doc["items"];
+        if (doc.is_object()) doc = json::array({doc});
+        if (!doc.is_array()) {
+          ctx.err() << "polarig: " << q_file << " is not a JSON array of items\n";
+          return kExitUsage;
+        }
+        items = doc;
+      } else {
+        for (const auto& e : q_expressions) {
+          json item = {{"expression", e}};
+          if (qp_opt->count()) item["protocol"] = q_protocol;
+          if (q_hold) item["hold"] = true;
+          if (q_hold && !q_prompt.empty()) item["prompt"] = q_prompt;
+          items.push_back(item);
+        }
+      }
+      json p = {{"items", items}};
+      if (q_front)
+        p["position"] = "front";
+      else if (qpos_opt->count())
+        p["position"] = q_position;
+      json result;
+      if (int rc = ctx.call("queue.add", p, result); rc != kExitOk) return rc;
+      ctx.print(result, [](const json& r) {
+        const json added = r.value("items", json::array());
+        return added.empty() ? formatResult(r)
+                             : formatObjectTable(
+                                   added, {"item_id", "expression", "protocol", "hold", "prompt"});
+      });
+      return kExitOk;
+    };
+  });
+  simple(queue->add_subcommand("list", "the queued items"), "queue.list", none, formatQueue);
+  auto* q_remove = queue->add_subcommand("remove", "remove one item");
+  q_remove->add_option("ITEM_ID", item_id, "item id (from queue list)")->required();
+  q_remove->callback([&] {
+    action = [&](Context& ctx) {
+      if (int rc = ctx.connect(); rc != kExitOk) return rc;
+      CallResult r = ctx.rawCall("queue.remove", {{"item_id", item_id}}, ctx.callTimeout());
+      // Item ids are strings in our daemon; should one number them, a
+      // numeric argument is retried as a number instead of failing.
+      if (r.status == ClientStatus::kRpcError && r.error.code == -32602 && allDigits(item_id))
+        r = ctx.rawCall("queue.remove", {{"item_id", std::stoll(item_id)}}, ctx.callTimeout());
+      if (!r.ok()) return ctx.report(r, "queue.remove");
+      ctx.print(r.result, formatResult);
+      return kExitOk;
+    };
+  });
+  simple(queue->add_subcommand("clear", "remove every item"), "queue.clear", none, formatResult);
+  simple(queue->add_subcommand("start", "run the items in order in the open session"),
+         "queue.start", none, formatResult);
+  simple(queue->add_subcommand("continue", "go on past a hold"), "queue.continue", none,
+         formatResult);
+  simple(queue->add_subcommand("stop", "stop after the take in progress"), "queue.stop", none,
+         formatResult);
+
+  // events
+  std::vector<std::string> topics;
+  auto* events = app.add_subcommand("events", "follow the event stream until Ctrl-C");
+  events->add_option("--topic", topics, "only events whose type starts with PREFIX (repeatable)")
+      ->allow_extra_args(false);
+  events->callback([&] { action = [&](Context& ctx) { return runEvents(ctx, topics); }; });
+
+  // lock
+  auto* lock = app.add_subcommand("lock", "one controlling client, any number of observers")
+                   ->require_subcommand(1);
+  std::string owner, release_key;
+  auto* l_acquire = lock->add_subcommand("acquire", "take the lock; prints the key");
+  l_acquire->add_option("OWNER", owner, "who holds it (shown to others)")->required();
+  l_acquire->callback([&] {
+    action = [&](Context& ctx) {
+      json result;
+      if (int rc = ctx.call("lock.acquire", {{"owner", owner}}, result); rc != kExitOk) return rc;
+      ctx.print(result, formatResult);
+      if (!ctx.options().json && result.contains("lock_key"))
+        ctx.err() << "polarig: pass --lock-key " << scalarText(result["lock_key"])
+                  << " (or export POLARIG_LOCK_KEY) to drive the rig\n";
+      return kExitOk;
+    };
+  });
+  auto* l_release = lock->add_subcommand("release", "give the lock back");
+  l_release->add_option("KEY", release_key, "the key from lock acquire")->required();
+  simple(
+      l_release, "lock.release",
+      [&] {
+        return json{{"lock_key", release_key}};
+      },
+      formatResult);
+
+  // sim
+  auto* sim = app.add_subcommand("sim", "simulated devices")->require_subcommand(1);
+  std::string fault_device, fault;
+  int fault_count = 1;
+  auto* s_fault = sim->add_subcommand("fault", "inject a fault into a sim device");
+  s_fault->add_option("DEVICE", fault_device, "device id")->required();
+  s_fault
+      ->add_option("FAULT", fault,
+                   "drop_frame, corrupt_frame, timeout, disconnect, reconnect, stuck, slow")
+      ->required();
+  auto* count_opt = s_fault->add_option("--count", fault_count, "operations affected (default 1)")
+                        ->check(CLI::PositiveNumber);
+  simple(
+      s_fault, "sim.fault",
+      [&, count_opt] {
+        json p = {{"device", fault_device}, {"fault", fault}};
+        if (count_opt->count()) p["count"] = fault_count;
+        return p;
+      },
+      formatResult);
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    // --help is a "success" parse error; everything else is a usage error.
+    const int rc = app.exit(e, out, err);
+    return rc == 0 ? kExitOk : kExitUsage;
+  }
+  if (!action) {
+    err << app.help();
+    return kExitUsage;
+  }
+  Context ctx(opts, out, err, &gInterrupted);
+  return action(ctx);
+}
+
+}  // namespace polarig::cli
