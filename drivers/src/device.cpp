@@ -166,7 +166,8 @@ nlohmann::json Device::describe() const {
   nlohmann::json info;
   {
     std::lock_guard<std::mutex> g(call_mutex_);
-    for (auto& [k, v] : backendBase().counters().items()) counters[k] = v;
+    const nlohmann::json extra = backendBase().counters();  // range-for would not keep a temporary alive
+    for (const auto& [k, v] : extra.items()) counters[k] = v;
     info = backendBase().info();
   }
   info["latency_ms"] = nsToMs(timing_.latency_ns);

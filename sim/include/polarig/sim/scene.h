@@ -1,0 +1,64 @@
+// What a simulated camera sees: the procedural head, ray cast once per camera
+// (CameraView), and the noiseless diffuse and specular images of a light
+// pattern under the continuous-sphere lighting model of sim/README.md.
+// Thread-safety: reentrant (immutable after construction).
+#pragma once
+
+#include <cstdint>
+#include <vector>
+
+#include "polarig/common/pattern.h"
+#include "polarig/drivers/camera.h"
+#include "polarig/sim/world.h"
+
+namespace polarig::sim {
+
+// Surface properties at a point on the head.
+struct SurfaceSample {
+  Vec3 normal{0, 0, 1};  // unit, rig frame, with the fine detail
+  double albedo = 0.5;   // diffuse, in [0.3, 0.8]
+  double specular = 0.1; // specular albedo ks, in [0.05, 0.2]
+};
+
+// The head: an ellipsoid with procedural bumps, albedo blotches and freckles.
+class HeadModel {
+ public:
+  explicit HeadModel(const HeadParams& params);
+  const HeadParams& params() const { return params_; }
+  // Nearest hit of the ray origin + s * dir (s > 0); false on a miss.
+  bool intersect(const Vec3& origin, const Vec3& dir, Vec3& hit) const;
+  SurfaceSample sample(const Vec3& point) const;
+
+ private:
+  struct Wave {
+    double kx, ky, kz, phase, amplitude;
+  };
+  HeadParams params_;
+  std::vector<Wave> bumps_, albedo_waves_, specular_waves_;
+};
+
+// Per-pixel geometry of one camera, for the pixels that see the head
+// (structure of arrays, `pixel[i]` the row-major pixel index of entry i).
+struct CameraView {
+  int width = 0;
+  int height = 0;
+  std::vector<std::uint32_t> pixel;
+  std::vector<float> nx, ny, nz;  // true normal, rig frame
+  std::vector<float> vx, vy, vz;  // unit vector from the surface toward the camera
+  std::vector<float> albedo, specular;
+
+  static CameraView build(const HeadModel& head, const drivers::CameraCalibration& cal);
+  std::size_t size() const { return pixel.size(); }
+};
+
+// Noiseless radiance of one pattern at each CameraView entry, before the
+// polarizer: a cross frame sees diffuse/2, a parallel one diffuse/2 + specular.
+struct Shading {
+  std::vector<float> diffuse;
+  std::vector<float> specular;
+};
+
+Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<Vec3>& leds,
+              const HeadParams& head);
+
+}  // namespace polarig::sim

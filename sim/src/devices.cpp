@@ -1,0 +1,173 @@
+// The sim light, polarizer and trigger: thin front ends that record what they
+// were told into the shared World, with fault injection.
+#include <memory>
+
+#include "faults.h"
+#include "sim_backends.h"
+
+namespace polarig::sim {
+namespace {
+
+constexpr int kSlowFactor = 10;
+
+// Light controller. Settle latency = DeviceConfig.timing.latency_ns.
+// Thread-safety: thread-safe.
+class SimLight final : public drivers::LightBackend {
+ public:
+  SimLight(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
+      : world_(std::move(world)), id_(c.id), settle_ns_(c.timing.latency_ns),
+        faults_(c.id, "light", {"timeout", "slow"}, counters_) {}
+  Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
+
+  Status open() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("open");
+    return {};
+  }
+  void close() override {}
+  Status recover() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("recover");
+    return {};
+  }
+  bool disconnected() const override { return faults_.disconnected(); }
+  Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+  nlohmann::json info() const override {
+    return {{"model", "polarig sim light"}, {"leds", world_->leds().size()},
+            {"settle_ms", nsToMs(settle_ns_)}, {"faults_armed", faults_.armedJson()}};
+  }
+  nlohmann::json counters() const override { return counters_.toJson(); }
+
+  Status setPattern(const Pattern& pattern, const std::vector<float>& intensities) override {
+    if (faults_.disconnected()) return faults_.disconnectedError("set_pattern");
+    if (faults_.consume("timeout"))
+      return deviceError(id_, "timeout", id_ + ": no reply to set_pattern (simulated timeout)");
+    const TimeNs settle = faults_.consume("slow") ? settle_ns_ * kSlowFactor : settle_ns_;
+    world_->recordPattern(pattern, intensities, world_->clock().now(), settle);
+    counters_.add("patterns_set");
+    return {};
+  }
+
+ private:
+  std::shared_ptr<World> world_;
+  std::string id_;
+  TimeNs settle_ns_;
+  drivers::Counters counters_;
+  FaultSet faults_;
+};
+
+// Polarizer. Switch time = DeviceConfig.timing.latency_ns.
+// Thread-safety: thread-safe.
+class SimPolarizer final : public drivers::PolarizerBackend {
+ public:
+  SimPolarizer(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
+      : world_(std::move(world)), id_(c.id), switch_ns_(c.timing.latency_ns),
+        faults_(c.id, "polarizer", {"stuck", "timeout", "slow"}, counters_) {}
+  Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
+
+  Status open() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("open");
+    return {};
+  }
+  void close() override {}
+  Status recover() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("recover");
+    return {};
+  }
+  bool disconnected() const override { return faults_.disconnected(); }
+  Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+  nlohmann::json info() const override {
+    return {{"model", "polarig sim polarizer"}, {"switch_ms", nsToMs(switch_ns_)},
+            {"faults_armed", faults_.armedJson()}};
+  }
+  nlohmann::json counters() const override { return counters_.toJson(); }
+
+  Status moveTo(Polarization target) override {
+    if (faults_.disconnected()) return faults_.disconnectedError("move");
+    const bool stuck = faults_.consume("stuck");
+    const TimeNs w = faults_.consume("slow") ? switch_ns_ * kSlowFactor : switch_ns_;
+    world_->recordMove(target, world_->clock().now(), w, stuck);
+    counters_.add("moves");
+    return {};
+  }
+
+  Result<drivers::PolarizerReading> read() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("read");
+    if (faults_.consume("timeout"))
+      return deviceError(id_, "timeout", id_ + ": no reply to read (simulated timeout)");
+    const PolarizerState s = world_->polarizerAt(world_->clock().now());
+    return drivers::PolarizerReading{s.target, s.in_position};
+  }
+
+ private:
+  std::shared_ptr<World> world_;
+  std::string id_;
+  TimeNs switch_ns_;
+  drivers::Counters counters_;
+  FaultSet faults_;
+};
+
+// Trigger output: a pulse on the World's bus. Thread-safety: thread-safe.
+class SimTrigger final : public drivers::TriggerBackend {
+ public:
+  SimTrigger(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
+      : world_(std::move(world)), id_(c.id),
+        faults_(c.id, "trigger", {"timeout", "drop_pulse"}, counters_) {}
+  Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
+
+  Status open() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("open");
+    return {};
+  }
+  void close() override {}
+  Status recover() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("recover");
+    return {};
+  }
+  bool disconnected() const override { return faults_.disconnected(); }
+  Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+  nlohmann::json info() const override {
+    return {{"model", "polarig sim trigger"}, {"faults_armed", faults_.armedJson()}};
+  }
+  nlohmann::json counters() const override { return counters_.toJson(); }
+
+  Result<TimeNs> fire() override {
+    if (faults_.disconnected()) return faults_.disconnectedError("fire");
+    if (faults_.consume("timeout"))
+      return deviceError(id_, "timeout", id_ + ": no acknowledgement of fire (simulated timeout)");
+    const TimeNs t = world_->clock().now();
+    // drop_pulse: the host believes it fired, but no camera sees the edge.
+    if (!faults_.consume("drop_pulse")) world_->broadcastTrigger(t);
+    counters_.add("pulses");
+    return t;
+  }
+
+ private:
+  std::shared_ptr<World> world_;
+  std::string id_;
+  drivers::Counters counters_;
+  FaultSet faults_;
+};
+
+template <typename Impl, typename Base>
+Result<std::unique_ptr<Base>> build(std::shared_ptr<World> world, const drivers::DeviceConfig& c) {
+  auto impl = std::make_unique<Impl>(std::move(world), c);
+  Status st = impl->configure(c);
+  if (!st) return std::move(st).error();
+  return std::unique_ptr<Base>(std::move(impl));
+}
+
+}  // namespace
+
+Result<std::unique_ptr<drivers::LightBackend>> makeSimLight(std::shared_ptr<World> world,
+                                                             const drivers::DeviceConfig& c) {
+  return build<SimLight, drivers::LightBackend>(std::move(world), c);
+}
+Result<std::unique_ptr<drivers::PolarizerBackend>> makeSimPolarizer(
+    std::shared_ptr<World> world, const drivers::DeviceConfig& c) {
+  return build<SimPolarizer, drivers::PolarizerBackend>(std::move(world), c);
+}
+Result<std::unique_ptr<drivers::TriggerBackend>> makeSimTrigger(std::shared_ptr<World> world,
+                                                                 const drivers::DeviceConfig& c) {
+  return build<SimTrigger, drivers::TriggerBackend>(std::move(world), c);
+}
+
+}  // namespace polarig::sim

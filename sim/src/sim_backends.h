@@ -1,0 +1,21 @@
+// Factories of the sim back ends (internal to polarig_sim; the public entry
+// point is registerBackends in polarig/sim/backends.h).
+#pragma once
+
+#include <memory>
+
+#include "polarig/drivers/registry.h"
+#include "polarig/sim/world.h"
+
+namespace polarig::sim {
+
+Result<std::unique_ptr<drivers::CameraBackend>> makeSimCamera(std::shared_ptr<World> world,
+                                                               const drivers::DeviceConfig& c);
+Result<std::unique_ptr<drivers::LightBackend>> makeSimLight(std::shared_ptr<World> world,
+                                                             const drivers::DeviceConfig& c);
+Result<std::unique_ptr<drivers::PolarizerBackend>> makeSimPolarizer(
+    std::shared_ptr<World> world, const drivers::DeviceConfig& c);
+Result<std::unique_ptr<drivers::TriggerBackend>> makeSimTrigger(std::shared_ptr<World> world,
+                                                                 const drivers::DeviceConfig& c);
+
+}  // namespace polarig::sim

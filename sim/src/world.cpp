@@ -1,0 +1,144 @@
+#include "polarig/sim/world.h"
+
+#include <algorithm>
+#include <cmath>
+
+namespace polarig::sim {
+namespace {
+
+double fractionOf(Polarization p) { return p == Polarization::Parallel ? 1.0 : 0.0; }
+
+double progress(TimeNs now, TimeNs start, TimeNs duration) {
+  if (duration <= 0) return now >= start ? 1.0 : 0.0;
+  return std::clamp(static_cast<double>(now - start) / static_cast<double>(duration), 0.0, 1.0);
+}
+
+// Adds `w` of `p`, merging equal patterns so that blends of blends stay short.
+void addComponent(std::vector<LightComponent>& out, const Pattern& p, double w) {
+  if (w <= 0.0) return;
+  for (auto& c : out)
+    if (c.pattern == p) {
+      c.weight += w;
+      return;
+    }
+  out.push_back({p, w});
+}
+
+}  // namespace
+
+World::World(Clock& clock, std::vector<Vec3> leds, const nlohmann::json& options)
+    : clock_(clock), leds_(std::move(leds)) {
+  if (options.is_object() && options.contains("head")) {
+    const auto& h = options.at("head");
+    if (h.contains("semi_axes")) head_.semi_axes = h.at("semi_axes").get<Vec3>();
+    head_.bump_deg = h.value("bump_deg", head_.bump_deg);
+    head_.specular_exponent = h.value("specular_exponent", head_.specular_exponent);
+    head_.point_scale = h.value("point_scale", head_.point_scale);
+  }
+  if (options.is_object()) head_.seed = options.value("seed", head_.seed);
+}
+
+LightState World::lightAtLocked(TimeNs t) const {
+  // Latest change at or before t; before all retained history, the state the
+  // oldest retained change started from (exact while history has not wrapped).
+  const LightEvent* e = nullptr;
+  for (auto it = light_.rbegin(); it != light_.rend(); ++it)
+    if (it->t <= t) {
+      e = &*it;
+      break;
+    }
+  if (!e) {
+    if (light_.empty()) return {{{Pattern::dark(), 1.0}}, true};
+    return {light_.front().before, true};
+  }
+  const double a = progress(t, e->t, e->settle_ns);
+  LightState s;
+  s.settled = a >= 1.0;
+  addComponent(s.components, e->pattern, a);
+  for (const auto& c : e->before) addComponent(s.components, c.pattern, (1.0 - a) * c.weight);
+  return s;
+}
+
+LightState World::lightAt(TimeNs t) const {
+  std::lock_guard<std::mutex> g(mutex_);
+  return lightAtLocked(t);
+}
+
+void World::recordPattern(const Pattern& pattern, std::vector<float> intensities, TimeNs t,
+                          TimeNs settle_ns) {
+  std::lock_guard<std::mutex> g(mutex_);
+  LightEvent e;
+  e.t = t;
+  e.settle_ns = settle_ns;
+  e.pattern = pattern;
+  e.intensities = std::move(intensities);
+  e.before = lightAtLocked(t).components;
+  // Drop negligible leftovers of long-gone patterns and renormalise.
+  std::erase_if(e.before, [](const LightComponent& c) { return c.weight < 1e-6; });
+  double sum = 0;
+  for (const auto& c : e.before) sum += c.weight;
+  if (sum > 0)
+    for (auto& c : e.before) c.weight /= sum;
+  light_.push_back(std::move(e));
+  if (light_.size() > kHistory) light_.pop_front();
+}
+
+PolarizerState World::polarizerAtLocked(TimeNs t) const {
+  const MoveEvent* e = nullptr;
+  for (auto it = moves_.rbegin(); it != moves_.rend(); ++it)
+    if (it->t <= t) {
+      e = &*it;
+      break;
+    }
+  if (!e) {
+    if (moves_.empty()) return {Polarization::Cross, 0.0, true};
+    const MoveEvent& first = moves_.front();
+    return {first.target, first.f_start, false};
+  }
+  const double goal = fractionOf(e->target);
+  const bool already_there = !e->stuck && std::abs(e->f_start - goal) < 1e-12;
+  double p = already_there ? 1.0 : progress(t, e->t, e->switch_ns);
+  // A stuck move jams halfway: visibly wrong in both states.
+  if (e->stuck) p = std::min(p, 0.5);
+  PolarizerState s;
+  s.target = e->target;
+  s.specular_fraction = e->f_start + (goal - e->f_start) * p;
+  s.in_position = !e->stuck && p >= 1.0;
+  return s;
+}
+
+PolarizerState World::polarizerAt(TimeNs t) const {
+  std::lock_guard<std::mutex> g(mutex_);
+  return polarizerAtLocked(t);
+}
+
+void World::recordMove(Polarization target, TimeNs t, TimeNs switch_ns, bool stuck) {
+  std::lock_guard<std::mutex> g(mutex_);
+  MoveEvent e;
+  e.t = t;
+  e.switch_ns = switch_ns;
+  e.target = target;
+  e.stuck = stuck;
+  e.f_start = polarizerAtLocked(t).specular_fraction;
+  moves_.push_back(e);
+  if (moves_.size() > kHistory) moves_.pop_front();
+}
+
+int World::addTriggerListener(TriggerListener listener) {
+  std::lock_guard<std::mutex> g(bus_mutex_);
+  const int token = next_token_++;
+  listeners_[token] = std::move(listener);
+  return token;
+}
+
+void World::removeTriggerListener(int token) {
+  std::lock_guard<std::mutex> g(bus_mutex_);
+  listeners_.erase(token);
+}
+
+void World::broadcastTrigger(TimeNs t) {
+  std::lock_guard<std::mutex> g(bus_mutex_);
+  for (auto& [token, l] : listeners_) l(t);
+}
+
+}  // namespace polarig::sim
