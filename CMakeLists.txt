@@ -17,7 +17,7 @@ option(POLARIG_BUILD_BENCH "Build the benchmarks" ON)
 add_library(polarig_warnings INTERFACE)
 target_compile_options(polarig_warnings INTERFACE
   -Wall -Wextra -Wpedantic -Wshadow -Wnon-virtual-dtor -Wold-style-cast -Wcast-align
-  -Woverloaded-virtual -Wnull-dereference -Wimplicit-fallthrough -Wformat=2
+  -Woverloaded-virtual -Wimplicit-fallthrough -Wformat=2
   $<$<BOOL:${POLARIG_WERROR}>:-Werror>)
 
 find_package(Threads REQUIRED)

@@ -6,5 +6,5 @@ add_library(polarig_drivers STATIC
   src/roles.cpp
   src/registry.cpp)
 target_include_directories(polarig_drivers PUBLIC include)
-target_link_libraries(polarig_drivers PUBLIC polarig_common nlohmann_json::nlohmann_json
+target_link_libraries(polarig_drivers PUBLIC polarig_common nlohmann_json::nlohmann_json spdlog::spdlog
   PRIVATE polarig_warnings)

@@ -31,8 +31,10 @@ StepTiming stepTiming(const Latencies& lat, const PlannedShot* previous, TimeNs 
   // Exposure (not the pulse) must start after everything has settled.
   step.trigger_ns = std::max(step.setup_ns, ready - lat.trigger_to_exposure_ns);
   if (previous) {
-    step.trigger_ns =
-        std::max(step.trigger_ns, previous_trigger_ns + lat.exposure_ns + lat.readout_ns);
+    // A camera takes a pulse only once it has read out the previous frame:
+    // that is trigger-to-exposure + exposure + readout after the last pulse.
+    step.trigger_ns = std::max(step.trigger_ns, previous_trigger_ns + lat.trigger_to_exposure_ns +
+                                                    lat.exposure_ns + lat.readout_ns);
   }
   return step;
 }

@@ -90,10 +90,11 @@ TEST(PlanTest, StepTimingWaitsForExposureStartNotThePulse) {
   PlannedShot prev;
   const StepTiming next = stepTiming(lat, &prev, 50 * kMillisecond, false, 0);
   EXPECT_EQ(next.setup_ns, 58 * kMillisecond);
-  EXPECT_EQ(next.trigger_ns, 65 * kMillisecond);  // cameras ready: 50 + 5 + 10
-  // A long settle binds instead of the readout.
-  lat.light_settle_ns = 12 * kMillisecond;
-  EXPECT_EQ(stepTiming(lat, &prev, 50 * kMillisecond, false, 0).trigger_ns, 67 * kMillisecond);
+  // Cameras take the pulse once read out: 50 + 3 (t2e) + 5 + 10.
+  EXPECT_EQ(next.trigger_ns, 68 * kMillisecond);
+  // A long settle binds instead of the readout: 58 + 15 - 3.
+  lat.light_settle_ns = 15 * kMillisecond;
+  EXPECT_EQ(stepTiming(lat, &prev, 50 * kMillisecond, false, 0).trigger_ns, 70 * kMillisecond);
 }
 
 TEST(PlanTest, ToJsonGivesOrderOffsetsDurationAndStates) {

@@ -1,0 +1,119 @@
+// polarigd: the capture daemon. Loads the rig (the embedded simulated rig by
+// default), opens its devices, and serves PROTOCOL.md on a Unix socket until
+// SIGTERM or SIGINT, when the take in progress ends "interrupted" and
+// everything written stays.
+#include <csignal>
+#include <cstdio>
+#include <iostream>
+
+#include <CLI/CLI.hpp>
+#include <spdlog/sinks/stdout_color_sinks.h>
+#include <spdlog/spdlog.h>
+
+#include "capture_service.h"
+#include "methods.h"
+#include "polarig/common/socket_path.h"
+#include "polarig/config/rig_config.h"
+#include "polarig/protocol/server.h"
+#include "polarig/sim/backends.h"
+#include "polarig/storage/session_store.h"
+
+namespace {
+
+// Start-up failures: one line, a reason, non-zero exit (PROTOCOL.md).
+int fail(const std::string& why, int code = 1) {
+  std::fprintf(stderr, "polarigd: %s\n", why.c_str());
+  return code;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  using namespace polarig;
+  CLI::App app{"polarigd: light-stage capture daemon"};
+  std::string config_file, socket_flag, storage_flag, log_level = "info";
+  app.add_option("--config", config_file, "rig config (JSON); default: the embedded simulated rig");
+  app.add_option("--socket", socket_flag, "Unix socket path");
+  app.add_option("--storage", storage_flag, "storage root (overrides the config)");
+  app.add_option("--log-level", log_level, "trace, debug, info, warn, error")
+      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
+  app.set_version_flag("--version", "polarigd " POLARIG_VERSION);
+  CLI11_PARSE(app, argc, argv);
+
+  auto logger = spdlog::stderr_color_mt("polarigd");
+  spdlog::set_default_logger(logger);
+  spdlog::set_level(spdlog::level::from_str(log_level));
+  spdlog::set_pattern("%Y-%m-%d %H:%M:%S.%e %^%l%$ %v");
+
+  // Block the stop signals before any thread starts, so only sigwait sees them.
+  sigset_t stop_signals;
+  sigemptyset(&stop_signals);
+  sigaddset(&stop_signals, SIGTERM);
+  sigaddset(&stop_signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
+  std::signal(SIGPIPE, SIG_IGN);
+
+  config::RigConfig cfg;
+  try {
+    cfg = config_file.empty() ? config::loadEmbeddedRig() : config::loadRigFile(config_file);
+  } catch (const config::ConfigError& e) {
+    return fail(std::string("bad config: ") + e.what(), 2);
+  } catch (const std::exception& e) {
+    return fail(std::string("bad config: ") + e.what(), 2);
+  }
+  if (!storage_flag.empty()) cfg.storage.root = std::filesystem::absolute(storage_flag).lexically_normal();
+  const std::string socket_path = resolveSocketPath(socket_flag, cfg.server.socket);
+
+  drivers::BackendRegistry registry;
+  Clock& clock = SteadyClock::instance();
+  auto world = sim::registerBackends(registry, clock, cfg.leds, cfg.sim);
+  auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
+  if (!rig) return fail("bad config: " + rig.error().message, 2);
+
+  auto format = storage::parseFrameFormat(cfg.storage.frame_format);
+  if (!format) return fail("bad config: " + format.error().message, 2);
+  storage::FrameWriter writer({format.value(), cfg.storage.writer_threads, cfg.storage.sync});
+  storage::SessionStore store(cfg.storage.root, writer);
+  if (auto st = store.init(); !st) return fail("storage not writable: " + st.error().message);
+
+  protocol::ServerOptions sopts;
+  sopts.socket_path = socket_path;
+  sopts.event_buffer = cfg.server.event_buffer;
+  protocol::Server server(sopts);
+  if (auto st = server.listen(); !st) return fail(st.error().message);
+
+  if (auto st = rig.value()->openAll(); !st) {
+    server.stop();
+    return fail("device " + st.error().device + " cannot start: " + st.error().message);
+  }
+  sequencer::Sequencer seq(*rig.value(), clock, cfg.sequencer);
+  if (auto st = seq.start(); !st) {
+    server.stop();
+    return fail("cannot start acquisition: " + st.error().message);
+  }
+
+  daemon::CaptureService service(cfg, *rig.value(), seq, store, writer,
+                                 [&server](const std::string& type, nlohmann::json fields) {
+                                   server.publish(type, std::move(fields));
+                                 });
+  service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
+  for (drivers::Device* d : rig.value()->all())
+    d->setStateListener([&service](const std::string& id, drivers::DeviceState s, const std::string& why) {
+      service.onDeviceState(id, s, why);
+    });
+  daemon::registerMethods(server, service);
+  server.start();
+  spdlog::info("polarigd {} ready: rig \"{}\" ({}), {} cameras, socket {}, storage {}", POLARIG_VERSION,
+               cfg.name, rig.value()->allSimulated() ? "simulated" : "hardware",
+               rig.value()->cameras().size(), socket_path, cfg.storage.root.string());
+
+  int sig = 0;
+  sigwait(&stop_signals, &sig);
+  spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  service.shutdown(clock.now() + 10 * kSecond);
+  server.stop();
+  seq.shutdown();
+  rig.value()->closeAll();
+  spdlog::info("polarigd stopped cleanly");
+  return 0;
+}

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Builds the release preset and prints the benchmark figures (docs/benchmarks.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/build.sh
+echo "== sequencer timing"
+build/release/bin/sequencer_bench --takes "${TAKES:-20}"
+echo
+echo "== frame path"
+build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
