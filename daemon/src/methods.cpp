@@ -67,7 +67,8 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
   // The lock methods are not themselves subject to the lock: acquire answers
   // "locked" by itself, release needs the key anyway.
   add("lock.acquire", &CaptureService::lockAcquire, false);
-  add("lock.release", &CaptureService::lockRelease, false);
+  server.addMethod(  // its lock_key is the one to release, so it is not stripped
+      "lock.release", [&svc](protocol::Call& c) { answer(c, svc.lockRelease(c.params)); }, false);
 
   add("sim.fault", &CaptureService::simFault, true);
 

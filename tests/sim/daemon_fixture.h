@@ -10,6 +10,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <chrono>
 #include <filesystem>
 #include <fstream>
@@ -212,10 +213,11 @@ class RawConn {
     return json::parse(l, nullptr, false);
   }
   // True once the daemon has closed this connection.
+  // (Linux reports a close with our input unread as a reset, not an EOF.)
   bool closedByPeer() {
     char c;
     const ssize_t n = ::recv(fd_, &c, 1, 0);
-    return n == 0;
+    return n == 0 || (n < 0 && errno == ECONNRESET);
   }
 
  private:

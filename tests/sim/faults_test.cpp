@@ -95,7 +95,8 @@ TEST_F(FaultTest, DisconnectedCameraFailsTheTakeAndReconnectRecovers) {
   const json fault = c.waitEvent("device.fault", 5000);
   EXPECT_EQ(fault.value("device", ""), "cam1");
   json cam1;
-  for (const auto& d : c.ok("devices.list").at("devices"))
+  const json devices = c.ok("devices.list");
+  for (const auto& d : devices.at("devices"))
     if (d.at("id") == "cam1") cam1 = d;
   EXPECT_EQ(cam1.at("state"), "disconnected");
   c.ok("sim.fault", {{"device", "cam1"}, {"fault", "reconnect"}});
