@@ -74,11 +74,13 @@ PathResult framePath(drivers::Rig& rig, const fs::path& dir, std::size_t bytes) 
   const std::uint64_t shots = bytes / (frame_bytes * kCameras) + 1;
   const auto t0 = Steady::now();
   for (std::uint64_t s = 0; s < shots; ++s) {
-    // Closed loop: trigger only when every camera has a buffer to expose into.
+    // Closed loop: trigger only when every camera will have a buffer for the
+    // frame when it is read out (buffers in use plus frames still in flight).
     while (true) {
+      const std::uint64_t in_flight = s * kCameras - arrived.load();
       bool room = true;
       for (drivers::Camera* c : rig.cameras())
-        room = room && c->pool() && c->pool()->inUse() < c->pool()->capacity();
+        room = room && c->pool() && c->pool()->inUse() + in_flight < c->pool()->capacity();
       if (room) break;
       std::this_thread::sleep_for(std::chrono::microseconds(200));
     }
@@ -86,8 +88,14 @@ PathResult framePath(drivers::Rig& rig, const fs::path& dir, std::size_t bytes) 
     // Leave the cameras their exposure + readout before the next pulse.
     std::this_thread::sleep_for(std::chrono::milliseconds(16));
   }
-  while (arrived.load() < shots * kCameras &&
-         Steady::now() - t0 < std::chrono::seconds(600))
+  auto exhausted = [&] {
+    std::uint64_t n = 0;
+    for (drivers::Camera* c : rig.cameras()) n += c->pool()->exhausted();
+    return n;
+  };
+  const std::uint64_t exhausted_before = exhausted();
+  while (arrived.load() + (exhausted() - exhausted_before) < shots * kCameras &&
+         Steady::now() - t0 < std::chrono::seconds(120))
     std::this_thread::sleep_for(std::chrono::milliseconds(1));
   writer.drain();
   const double secs = std::chrono::duration<double>(Steady::now() - t0).count();
@@ -98,9 +106,8 @@ PathResult framePath(drivers::Rig& rig, const fs::path& dir, std::size_t bytes) 
   for (drivers::Camera* c : rig.cameras()) {
     c->stop();
     r.peak_buffers += c->pool()->peakInUse();
-    r.dropped += c->pool()->exhausted();
   }
-  r.dropped += shots * kCameras - arrived.load();
+  r.dropped = shots * kCameras - arrived.load();
   for (const auto& e : fs::directory_iterator(dir)) fs::remove(e.path());  // outside the timing
   return r;
 }
@@ -116,6 +123,7 @@ int main(int argc, char** argv) {
   app.add_option("--gib", gib, "GiB written per measurement");
   app.add_option("--rounds", rounds, "raw/path pairs to run");
   CLI11_PARSE(app, argc, argv);
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);  // progress lines show up when piped
   spdlog::set_level(spdlog::level::warn);
   fs::create_directories(dir);
 

@@ -73,6 +73,7 @@ int main(int argc, char** argv) {
   app.add_option("--takes", takes, "takes to run");
   app.add_option("--dir", dir, "where frames are written (same disk as a real session)");
   CLI11_PARSE(app, argc, argv);
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);  // progress lines show up when piped
   spdlog::set_level(spdlog::level::warn);
 
   config::RigConfig cfg = config::loadEmbeddedRig();

@@ -23,10 +23,10 @@ class FaultSet {
       : id_(std::move(device_id)), kind_(std::move(kind)), allowed_(std::move(allowed)),
         counters_(counters) {}
 
-  // "disconnect" and "reconnect" ignore the count; for the others it is the
+  // "disconnect", "reconnect" and "clear" (disarm all, reconnect) ignore the count; for the others it is the
   // number of operations affected (0 disarms).
   Status arm(const std::string& fault, int count) {
-    if (fault != "disconnect" && fault != "reconnect" && !allowed_.count(fault))
+    if (fault != "disconnect" && fault != "reconnect" && fault != "clear" && !allowed_.count(fault))
       return paramError("fault", "unknown_fault",
                         "fault " + fault + " does not apply to a " + kind_);
     if (count < 0) return paramError("count", "bad_count", "fault count must be >= 0");
@@ -36,6 +36,9 @@ class FaultSet {
       disconnected_ = true;
     } else if (fault == "reconnect") {
       if (disconnected_) applied("reconnect");
+      disconnected_ = false;
+    } else if (fault == "clear") {  // back to healthy: nothing armed, link up
+      armed_.clear();
       disconnected_ = false;
     } else {
       armed_[fault] = count;
