@@ -34,7 +34,7 @@ echo "== a session for subject 'emily', one expression, 15 shots"
 "$BIN/polarig" session open emily --operator demo
 "$BIN/polarig" capture start neutral --wait
 echo
-TAKE_DIR=$("$BIN/polarig" --json session get | python3 -c 'import json,sys; m=json.load(sys.stdin); print(m["path"] + "/" + m["takes"][-1]["path"] if not m["takes"][-1]["path"].startswith("/") else m["takes"][-1]["path"])')
+TAKE_DIR=$("$BIN/polarig" --json session get | python3 -c 'import json,sys; print(json.load(sys.stdin)["takes"][-1]["path"])')
 "$BIN/polarig" session close
 echo
 echo "== the take on disk: $TAKE_DIR"

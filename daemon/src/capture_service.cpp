@@ -53,8 +53,9 @@ struct CaptureService::TakeRun {
   std::string take_id;
   std::string expression;
   std::string protocol;
-  std::string item_id;  // queue item it came from, or empty
+  QueueItem item;        // the queue item it came from (item_id empty: capture.start)
   fs::path path;
+  std::optional<Error> storage_error;  // a shot whose frames could not be written
   int shots = 0;
   int stored = 0;
   std::unique_ptr<storage::TakeRecorder> recorder;
@@ -106,6 +107,10 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
                                               const json& entry, const std::optional<Error>& error) {
       if (error) {
         spdlog::error("[{}] shot {} not stored: {}", run->take_id, index, error->message);
+        {
+          std::lock_guard<std::mutex> g(svc->mutex_);
+          if (!run->storage_error) run->storage_error = *error;
+        }
         svc->publish_("storage.error", {{"take_id", run->take_id}, {"shot", index},
                                         {"reason", error->reason}, {"message", error->message}});
         return;
@@ -130,10 +135,6 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
 
   void onShotFailed(int index, int attempt, const Error& why) override {
     spdlog::warn("[{}] shot {} attempt {} failed: {}", run_->take_id, index, attempt, why.message);
-    {
-      std::lock_guard<std::mutex> g(svc_.mutex_);
-      svc_.counters_["shots_retaken"] += 1;
-    }
     svc_.publish_("shot.failed", {{"take_id", run_->take_id}, {"shot", index}, {"attempt", attempt},
                                   {"reason", why.reason}, {"device", why.device},
                                   {"message", why.message}});
@@ -157,7 +158,7 @@ CaptureService::CaptureService(const config::RigConfig& config, drivers::Rig& ri
     : config_(config), rig_(rig), sequencer_(sequencer), store_(store), writer_(writer),
       publish_(std::move(publish)) {
   for (const char* c : {"takes_complete", "takes_failed", "takes_aborted", "takes_interrupted",
-                        "frames_written", "shots_retaken"})
+                        "frames_written"})
     counters_[c] = 0;
   std::lock_guard<std::mutex> g(mutex_);
   state_ = derivedIdleStateLocked();
@@ -208,6 +209,8 @@ json CaptureService::statusLocked() const {
   const auto seq = sequencer_.counters();
   counters["frames_dropped"] = seq.frames_dropped;
   counters["frames_unexpected"] = seq.frames_unexpected;
+  counters["shots_retaken"] = seq.shots_retaken;
+  counters["frame_inbox_overflow"] = seq.inbox_overflow;
   counters["events_dropped"] = events_dropped_ ? events_dropped_() : 0;
   counters["frames_queued"] = writer_.queued();
   counters["frame_write_errors"] = writer_.writeErrors();
@@ -311,7 +314,18 @@ Result<json> CaptureService::sessionGet(const json& params) const {
   auto id = optString(params, "session_id");
   if (!id) return std::move(id).error();
   if (!id.value() && !store_.current()) return notAllowed("no_session", "no session is open; name one with session_id");
-  return store_.sessionManifest(id.value());
+  auto m = store_.sessionManifest(id.value());
+  if (!m) return m;
+  // Every path in a result is absolute (PROTOCOL.md); the file keeps them relative.
+  json manifest = std::move(m).value();
+  const std::string subject = manifest.value("subject", "");
+  const std::string session_id = manifest.value("session_id", "");
+  const fs::path base = store_.root() / subject / session_id;
+  manifest["path"] = base.string();
+  if (manifest.contains("takes") && manifest["takes"].is_array())
+    for (auto& t : manifest["takes"])
+      if (t.contains("path") && t["path"].is_string()) t["path"] = (base / t["path"].get<std::string>()).string();
+  return manifest;
 }
 
 Result<json> CaptureService::sessionList(const json& params) const {
@@ -354,9 +368,9 @@ Status CaptureService::recoverDevices() {
   return {};
 }
 
-Result<json> CaptureService::beginTakeLocked(const std::string& expression, const std::string& protocol_name,
-                                             const std::string& item_id) {
-  json pp = {{"protocol", protocol_name}};
+Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
+  const std::string& expression = item.expression;
+  json pp = {{"protocol", item.protocol}};
   auto protocol = protocolFor(pp, "protocol");
   if (!protocol) return std::move(protocol).error();
   if (auto st = recoverDevices(); !st) return std::move(st).error();
@@ -393,15 +407,18 @@ Result<json> CaptureService::beginTakeLocked(const std::string& expression, cons
   run->path = recorder.value()->path();
   run->expression = expression;
   run->protocol = protocol->name;
-  run->item_id = item_id;
+  run->item = item;
   run->shots = static_cast<int>(protocol->shots.size());
   run->recorder = std::move(recorder).value();
   run->observer = std::make_unique<Observer>(*this, run);
 
   sequencer::TakeRequest req{run->take_id, protocol.value(), false};
   if (auto st = sequencer_.startTake(req, run->observer.get()); !st) {
-    (void)run->recorder->finish("failed", {{"error", {{"reason", st.error().reason}, {"message", st.error().message}}}});
+    const json error = {{"reason", st.error().reason}, {"message", st.error().message}};
+    (void)run->recorder->finish("failed", {{"error", error}});
     (void)store_.takeEnded(run->take_id, "failed");
+    publish_("take.failed", {{"take_id", run->take_id}, {"status", "failed"}, {"path", run->path.string()},
+                             {"shots", 0}, {"error", error}});
     return std::move(st).error();
   }
   current_ = run;
@@ -422,7 +439,7 @@ Result<json> CaptureService::captureStart(const json& params) {
   if (current_ || sequencer_.busy() || queue_running_ || holding_)
     return notAllowed("busy", "a take or the queue is running: add takes to the queue instead");
   if (paused_) return notAllowed("busy", "capture is paused: resume or abort first");
-  return beginTakeLocked(expression.value(), protocol->name, "");
+  return beginTakeLocked(QueueItem{"", expression.value(), protocol->name, false, ""});
 }
 
 json CaptureService::takeResultLocked(const std::string& take_id) const {
@@ -454,11 +471,13 @@ void CaptureService::captureWait(const json& params, Answer answer) {
     const std::string status = m.value("status", "");
     if (status == "capturing")
       return answer(notAllowed("timeout", "take " + id.value() + " is still being written"));
-    return answer(json{{"take_id", id.value()}, {"status", status}, {"path", path.value().string()},
-                       {"shots", m.value("shots", json::array()).size()}, {"qc", m.value("qc", json(nullptr))}});
+    json r = {{"take_id", id.value()}, {"status", status}, {"path", path.value().string()},
+              {"shots", m.value("shots", json::array()).size()}, {"qc", m.value("qc", json(nullptr))}};
+    if (m.contains("error")) r["error"] = m.at("error");
+    return answer(r);
   }
   const double t = timeout.value().value_or(3600.0);
-  std::uint64_t key = next_item_++;
+  std::uint64_t key = next_waiter_++;
   waiters_.emplace(id.value(), std::make_pair(key, std::move(answer)));
   const std::string take_id = id.value();
   worker_.postAt(SteadyClock::instance().now() + static_cast<TimeNs>(t * 1e9), [this, take_id, key] {
@@ -490,7 +509,9 @@ Result<json> CaptureService::capturePause(const json& params) {
   if (m == "immediate" && current_) {
     // Stop after the current shot; the expression is captured again from its
     // first shot on resume (a face does not hold still across a pause).
-    retake_ = QueueItem{current_->item_id, current_->expression, current_->protocol, false, ""};
+    retake_ = current_->item;
+    retake_->hold = false;  // the operator resumes explicitly: no second prompt
+    retake_for_ = current_->take_id;
     paused_ = true;
     sequencer_.requestStop(sequencer::StopRequest::AfterShot);
   } else if (current_) {
@@ -512,6 +533,15 @@ Result<json> CaptureService::captureResume(const json&) {
     return json{{"state", toString(state_)}};
   }
   if (!paused_) return notAllowed("not_paused", "capture is not paused");
+  if (current_) {
+    // The interrupted take is still being saved; resume as soon as it is.
+    resume_when_ended_ = true;
+    return json{{"state", toString(state_)}, {"resuming", true}};
+  }
+  return resumeLocked();
+}
+
+Result<json> CaptureService::resumeLocked() {
   paused_ = false;
   if (retake_) {
     QueueItem item = *retake_;
@@ -520,7 +550,7 @@ Result<json> CaptureService::captureResume(const json&) {
       setStateLocked(derivedIdleStateLocked());
       return notAllowed("no_session", "the session was closed while paused");
     }
-    auto r = beginTakeLocked(item.expression, item.protocol, item.item_id);
+    auto r = beginTakeLocked(item);
     if (!r) {
       retake_ = item;
       paused_ = true;
@@ -542,9 +572,13 @@ Result<json> CaptureService::captureAbort(const json&) {
   retake_.reset();
   paused_ = false;
   pause_after_take_ = false;
-  if (current_) sequencer_.requestStop(sequencer::StopRequest::Abort);
-  else setStateLocked(derivedIdleStateLocked());
-  (void)rig_.light().safe();
+  resume_when_ended_ = false;
+  if (current_) {
+    sequencer_.requestStop(sequencer::StopRequest::Abort);  // it darkens once the exposure is over
+  } else {
+    setStateLocked(derivedIdleStateLocked());
+    (void)rig_.light().safe();
+  }
   publishQueueChangedLocked("aborted");
   spdlog::warn("capture aborted by request");
   return json{{"aborted", current_ ? json(current_->take_id) : json(nullptr)}};
@@ -553,12 +587,31 @@ Result<json> CaptureService::captureAbort(const json&) {
 // ---------------------------------------------------------------- take ended
 
 void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::TakeOutcome& outcome) {
-  const std::string status = statusName(outcome.status);
+  sequencer::TakeStatus st = outcome.status;
+  std::optional<Error> error = outcome.error;
+  // No other take can start before this one is finished here (current_ is
+  // still set), so draining the writer waits for this take's frames only.
+  writer_.drain();
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    if (run->storage_error && st == sequencer::TakeStatus::Complete) {
+      // A shot that is not on disk is a shot lost: the take did not complete.
+      st = sequencer::TakeStatus::Failed;
+      error = run->storage_error;
+    }
+  }
+  const std::string status = statusName(st);
+  if (st == sequencer::TakeStatus::Interrupted || st == sequencer::TakeStatus::Aborted) {
+    // The safe state (PROTOCOL.md): lights dark (done by the sequencer),
+    // polarizer crossed.
+    if (auto m = rig_.polarizer().moveTo(Polarization::Cross); !m)
+      spdlog::warn("[{}] polarizer not set to its safe state: {}", run->take_id, m.error().message);
+  }
   // Ground truth and other attachments first, then the final manifest.
   for (drivers::Camera* c : rig_.cameras())
     for (const auto& a : c->takeAttachments())
-      if (auto st = run->recorder->addAttachment(a.relative_path, a.bytes); !st)
-        spdlog::error("[{}] attachment {} not written: {}", run->take_id, a.relative_path, st.error().message);
+      if (auto as = run->recorder->addAttachment(a.relative_path, a.bytes); !as)
+        spdlog::error("[{}] attachment {} not written: {}", run->take_id, a.relative_path, as.error().message);
   json timing = {{"planned_duration_ms", nsToMs(outcome.plan.duration_ns)},
                  {"actual_duration_ms", nsToMs(outcome.ended_ns - outcome.started_ns)},
                  {"started_ns", outcome.started_ns}, {"ended_ns", outcome.ended_ns},
@@ -567,9 +620,8 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
     timing["actual_over_planned"] = static_cast<double>(outcome.ended_ns - outcome.started_ns) /
                                     static_cast<double>(outcome.plan.duration_ns);
   json fields = {{"timing", timing}};
-  if (outcome.error)
-    fields["error"] = {{"reason", outcome.error->reason}, {"message", outcome.error->message},
-                       {"device", outcome.error->device}};
+  if (error)
+    fields["error"] = {{"reason", error->reason}, {"message", error->message}, {"device", error->device}};
   Status fin = run->recorder->finish(status, fields);
   if (!fin) spdlog::error("[{}] final manifest not written: {}", run->take_id, fin.error().message);
   (void)store_.takeEnded(run->take_id, status);
@@ -578,34 +630,45 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
   json result = {{"take_id", run->take_id}, {"status", status}, {"path", run->path.string()},
                  {"shots", manifest.value("shots", json::array()).size()},
                  {"qc", manifest.value("qc", json(nullptr))}};
-  if (outcome.error) result["error"] = fields["error"];
+  if (error) result["error"] = fields["error"];
   spdlog::info("[{}] take {}: {} shots stored, {:.1f} ms (planned {:.1f} ms){}", run->take_id, status,
                result["shots"].get<std::size_t>(), nsToMs(outcome.ended_ns - outcome.started_ns),
-               nsToMs(outcome.plan.duration_ns), outcome.error ? ": " + outcome.error->message : "");
+               nsToMs(outcome.plan.duration_ns), error ? ": " + error->message : "");
 
   std::vector<Answer> answers;
   {
     std::lock_guard<std::mutex> g(mutex_);
-    const char* counter = outcome.status == sequencer::TakeStatus::Complete  ? "takes_complete"
-                          : outcome.status == sequencer::TakeStatus::Failed  ? "takes_failed"
-                          : outcome.status == sequencer::TakeStatus::Aborted ? "takes_aborted"
-                                                                             : "takes_interrupted";
+    const char* counter = st == sequencer::TakeStatus::Complete  ? "takes_complete"
+                          : st == sequencer::TakeStatus::Failed  ? "takes_failed"
+                          : st == sequencer::TakeStatus::Aborted ? "takes_aborted"
+                                                                 : "takes_interrupted";
     counters_[counter] += 1;
     ended_[run->take_id] = result;
+    ended_order_.push_back(run->take_id);
+    while (ended_order_.size() > kEndedKept) {  // older takes answer from disk
+      ended_.erase(ended_order_.front());
+      ended_order_.pop_front();
+    }
     auto [b, e] = waiters_.equal_range(run->take_id);
     for (auto it = b; it != e; ++it) answers.push_back(std::move(it->second.second));
     waiters_.erase(b, e);
     if (current_ == run) current_.reset();
-    // What the queue does after this take.
-    if (!run->item_id.empty() && outcome.status == sequencer::TakeStatus::Complete) {
-      // The item was consumed when its take started; nothing to remove.
-    } else if (!run->item_id.empty() && outcome.status == sequencer::TakeStatus::Failed) {
-      // Keep the failed item at the front so queue.start retries it.
-      queue_.push_front(QueueItem{run->item_id, run->expression, run->protocol, false, ""});
+    // An immediate pause retakes the expression only if the take really was
+    // interrupted; one that completed (or failed) anyway needs no retake.
+    if (retake_ && retake_for_ == run->take_id && st != sequencer::TakeStatus::Interrupted) {
+      retake_.reset();
+      retake_for_.clear();
+    }
+    // What the queue does after this take. A completed item was consumed
+    // when its take started; a failed one goes back to the front, whole, so
+    // queue.start retries it.
+    const bool from_queue = !run->item.item_id.empty();
+    if (from_queue && st == sequencer::TakeStatus::Failed) {
+      queue_.push_front(run->item);
       queue_running_ = false;
       publishQueueChangedLocked("take_failed");
     }
-    if (outcome.status == sequencer::TakeStatus::Aborted) queue_running_ = false;
+    if (st == sequencer::TakeStatus::Aborted) queue_running_ = false;
     if (stop_queue_after_take_) {
       queue_running_ = false;
       stop_queue_after_take_ = false;
@@ -618,11 +681,15 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
     if (shutting_down_) paused_ = false;
     setStateLocked(paused_ ? RigState::Paused : derivedIdleStateLocked());
   }
-  json ev = result;
-  const std::string type = "take." + std::string(outcome.status == sequencer::TakeStatus::Complete ? "completed" : status);
-  publish_(type, ev);
+  const std::string type = "take." + std::string(st == sequencer::TakeStatus::Complete ? "completed" : status);
+  publish_(type, result);
   for (auto& a : answers) a(result);
   std::lock_guard<std::mutex> g(mutex_);
+  if (resume_when_ended_ && paused_ && !shutting_down_) {
+    resume_when_ended_ = false;
+    if (auto r = resumeLocked(); !r)
+      spdlog::error("resume after the interrupted take failed: {}", r.error().message);
+  }
   advanceLocked();
 }
 
@@ -663,7 +730,7 @@ void CaptureService::advanceLocked() {
     publishQueueChangedLocked("holding");
     return;
   }
-  auto r = beginTakeLocked(item.expression, item.protocol, item.item_id);
+  auto r = beginTakeLocked(item);
   if (!r) {
     queue_.push_front(item);
     queue_running_ = false;
@@ -689,7 +756,11 @@ Result<CaptureService::QueueItem> CaptureService::parseItem(const json& item, co
   }
   q.expression = e.value();
   auto p = protocolFor(item, field + ".protocol");
-  if (!p) return std::move(p).error();
+  if (!p) {
+    Error err = std::move(p).error();
+    err.field = field + ".protocol";
+    return err;
+  }
   q.protocol = p->name;
   auto hold = optBool(item, "hold", false);
   if (!hold) {
@@ -745,8 +816,8 @@ Result<json> CaptureService::queueList(const json&) const {
   for (const auto& q : queue_) items.push_back(q.toJson());
   json current = nullptr;
   if (holding_) current = holding_->toJson(), current["state"] = "holding";
-  else if (current_ && !current_->item_id.empty())
-    current = {{"item_id", current_->item_id}, {"expression", current_->expression},
+  else if (current_ && !current_->item.item_id.empty())
+    current = {{"item_id", current_->item.item_id}, {"expression", current_->expression},
                {"take_id", current_->take_id}, {"state", "capturing"}};
   return json{{"items", items}, {"running", queue_running_}, {"current", current}};
 }
@@ -790,7 +861,7 @@ Result<json> CaptureService::queueContinue(const json&) {
   if (!holding_) return notAllowed("not_holding", "the queue is not holding for a prompt");
   QueueItem item = *holding_;
   holding_.reset();
-  auto r = beginTakeLocked(item.expression, item.protocol, item.item_id);
+  auto r = beginTakeLocked(item);
   if (!r) {
     holding_ = item;
     return r;
@@ -873,8 +944,8 @@ Result<json> CaptureService::simFault(const json& params) {
   auto count = optNumber(params, "count");
   if (!count) return std::move(count).error();
   const double c = count.value().value_or(1.0);
-  if (c < 1 || c > 1e6 || c != static_cast<double>(static_cast<int>(c)))
-    return paramError("count", "wrong_type", "\"count\" must be a whole number from 1");
+  if (c < 0 || c > 1e6 || c != static_cast<double>(static_cast<int>(c)))
+    return paramError("count", "wrong_type", "\"count\" must be a whole number from 0 (0 disarms)");
   drivers::Device* d = rig_.find(id.value());
   if (!d) return makeError(ErrorCode::NotFound, "no_such_device", "no device \"" + id.value() + "\" on this rig");
   if (!d->isSimulated())
@@ -884,7 +955,7 @@ Result<json> CaptureService::simFault(const json& params) {
     if (e.code == ErrorCode::InvalidParams) e.field = "fault";
     return e;
   }
-  if (fault.value() == "reconnect") (void)d->recover();
+  if (fault.value() == "reconnect" || fault.value() == "clear") (void)d->recover();
   return json{{"device", id.value()}, {"fault", fault.value()}, {"count", static_cast<int>(c)}};
 }
 
@@ -893,7 +964,9 @@ void CaptureService::onDeviceState(const std::string& id, drivers::DeviceState s
   if (state == drivers::DeviceState::Ok)
     publish_("device.recovered", {{"device", id}});
   else if (state != drivers::DeviceState::Closed)
-    publish_("device.fault", {{"device", id}, {"state", drivers::toString(state)}, {"reason", reason}});
+    publish_("device.fault", {{"device", id}, {"state", drivers::toString(state)},
+                              {"reason", state == drivers::DeviceState::Disconnected ? "disconnected" : "fault"},
+                              {"message", reason}});
   worker_.post([this] {
     std::lock_guard<std::mutex> g(mutex_);
     if (state_ == RigState::Idle || state_ == RigState::Fault) setStateLocked(derivedIdleStateLocked());

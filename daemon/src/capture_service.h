@@ -96,8 +96,10 @@ class CaptureService {
   Result<CaptureProtocol> protocolFor(const json& params, const std::string& field) const;
   Result<QueueItem> parseItem(const json& item, const std::string& field) const;
   // Starts a take now; the caller holds mutex_ and has checked the state.
-  Result<json> beginTakeLocked(const std::string& expression, const std::string& protocol,
-                               const std::string& item_id);
+  Result<json> beginTakeLocked(const QueueItem& item);
+  // Leaves the paused state: retakes an interrupted expression, or lets the
+  // queue go on.
+  Result<json> resumeLocked();
   Status recoverDevices();
   void takeEnded(std::shared_ptr<TakeRun> run, const sequencer::TakeOutcome& outcome);
   // Decides what runs next once a take has ended (queue, pause, hold).
@@ -123,12 +125,17 @@ class CaptureService {
   bool queue_running_ = false;
   std::optional<QueueItem> holding_;      // the hold item waiting for queue.continue
   std::optional<QueueItem> retake_;       // interrupted by an immediate pause
+  std::string retake_for_;                // the take whose interruption retake_ redoes
+  bool resume_when_ended_ = false;        // resume asked while the take was still ending
   bool pause_after_take_ = false;
   bool paused_ = false;
   bool stop_queue_after_take_ = false;
   bool shutting_down_ = false;
   std::uint64_t next_item_ = 1;
+  std::uint64_t next_waiter_ = 1;
+  static constexpr std::size_t kEndedKept = 1024;  // capture.wait answers kept in memory
   std::map<std::string, json> ended_;     // take_id -> capture.wait result
+  std::deque<std::string> ended_order_;
   std::multimap<std::string, std::pair<std::uint64_t, Answer>> waiters_;
   std::optional<std::string> lock_key_;
   std::string lock_owner_;

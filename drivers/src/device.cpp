@@ -65,8 +65,8 @@ void Device::setStateListener(StateListener l) {
 void Device::setState(DeviceState s, const std::string& reason) {
   const DeviceState old = state_.exchange(s);
   if (old == s) return;
-  if (s == DeviceState::Ok)
-    spdlog::info("device {}: {} -> ok", id_, toString(old));
+  if (s == DeviceState::Ok || s == DeviceState::Closed)
+    spdlog::info("device {}: {} -> {}", id_, toString(old), toString(s));
   else
     spdlog::warn("device {}: {} -> {} ({})", id_, toString(old), toString(s), reason);
   StateListener l;
@@ -120,6 +120,16 @@ Status Device::recover() {
   counters_.add("recoveries");
   setState(DeviceState::Ok, "recovered");
   return {};
+}
+
+bool Device::linkUp() {
+  bool lost = false;
+  {
+    std::lock_guard<std::mutex> g(call_mutex_);
+    lost = backendBase().disconnected();
+  }
+  if (lost) setState(DeviceState::Disconnected, id_ + ": link lost");
+  return !lost;
 }
 
 Status Device::injectFault(const std::string& fault, int count) {

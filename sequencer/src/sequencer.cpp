@@ -157,6 +157,7 @@ struct Sequencer::Impl {
 
   std::atomic<std::uint64_t> frames_dropped{0};
   std::atomic<std::uint64_t> frames_unexpected{0};
+  std::atomic<std::uint64_t> inbox_overflow{0};  // also counted as dropped by the shot that misses it
   std::atomic<std::uint64_t> shots_retaken{0};
   mutable std::mutex counters_mutex;
   std::vector<double> last_trigger_error_us;
@@ -257,7 +258,7 @@ void Sequencer::Impl::onFrame(drivers::Frame&& frame) {
       frames_unexpected.fetch_add(1);
       rejected = std::move(frame);
     } else if (inbox.size() >= options.frame_inbox) {
-      frames_dropped.fetch_add(1);
+      inbox_overflow.fetch_add(1);
       rejected = std::move(frame);
     } else {
       inbox.push_back(std::move(frame));
@@ -281,8 +282,10 @@ void Sequencer::Impl::failFrame(Take& t, InFlight& s, std::size_t cam, const cha
   (void)t;
   frames_dropped.fetch_add(1);
   if (s.error) return;  // the first failure names the shot's cause
-  const drivers::Camera& camera = *cameras[cam];
-  if (camera.state() == drivers::DeviceState::Disconnected) {
+  drivers::Camera& camera = *cameras[cam];
+  // A camera that lost its link mid-take shows it only by sending nothing:
+  // ask it, so the take fails at once instead of re-shooting into the void.
+  if (!camera.linkUp() || camera.state() == drivers::DeviceState::Disconnected) {
     s.error = deviceError(camera.id(), "disconnected",
                           "Camera " + camera.id() + " is disconnected; reconnect it.");
     s.retryable = false;
@@ -837,6 +840,7 @@ SequencerCounters Sequencer::counters() const {
   SequencerCounters c;
   c.frames_dropped = impl_->frames_dropped.load();
   c.frames_unexpected = impl_->frames_unexpected.load();
+  c.inbox_overflow = impl_->inbox_overflow.load();
   c.shots_retaken = impl_->shots_retaken.load();
   std::lock_guard lock(impl_->counters_mutex);
   c.trigger_error_us = impl_->last_trigger_error_us;

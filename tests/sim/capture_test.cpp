@@ -139,7 +139,12 @@ TEST_F(CaptureTest, RetakeMakesANewTakeOfTheSameExpression) {
   EXPECT_EQ(r.at("status"), "complete");
   EXPECT_EQ(r.at("shots"), 8);
   const json session = c.ok("session.get");
-  EXPECT_EQ(session.at("takes").size(), 2u);
+  ASSERT_EQ(session.at("takes").size(), 2u);
+  for (const auto& t : session.at("takes")) {
+    const fs::path p = t.at("path").get<std::string>();
+    EXPECT_TRUE(p.is_absolute()) << p;  // every path in a result is absolute
+    EXPECT_TRUE(fs::exists(p / "take.json")) << p;
+  }
   const json closed = c.ok("session.close");
   EXPECT_EQ(closed.at("takes"), 2);
   const json list = c.ok("session.list", {{"subject", "emily"}});
@@ -237,6 +242,24 @@ TEST_F(CaptureTest, ImmediatePauseInterruptsAndResumeRetakesFromTheFirstShot) {
   const json rb = waitTake(c, b);
   EXPECT_EQ(rb.at("status"), "complete");
   EXPECT_EQ(rb.at("shots"), 15);
+}
+
+TEST_F(CaptureTest, ResumeRightAfterAnImmediatePauseRetakesOnce) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"shot.completed", "take.started"}}});
+  openSession(c);
+  const std::string a = c.ok("capture.start", {{"expression", "quick"}}).at("take_id");
+  c.waitEvent("shot.completed", 10000);
+  c.ok("capture.pause", {{"mode", "immediate"}});
+  c.ok("capture.resume");  // while the interrupted take may still be saving
+  EXPECT_EQ(waitTake(c, a).at("status"), "interrupted");
+  c.waitEvent("take.started", 10000, [](const json& e) { return e.value("take_id", "") == "002-quick"; });
+  const json b = waitTake(c, "002-quick");
+  EXPECT_EQ(b.at("status"), "complete");
+  std::this_thread::sleep_for(milliseconds(300));
+  const json st = c.ok("rig.status");
+  EXPECT_EQ(st.at("state"), "idle");
+  EXPECT_EQ(c.ok("session.get").at("takes").size(), 2u);  // no stray third take
 }
 
 TEST_F(CaptureTest, AbortKeepsEveryWrittenFrameAndStopsTheQueue) {

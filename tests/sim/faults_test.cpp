@@ -26,7 +26,7 @@ class FaultTest : public ::testing::Test {
     // Every device healthy before each case.
     Conn c(daemon_->socket());
     for (const char* d : {"cam0", "cam1", "leds", "polarizer", "trigger"})
-      c.call("sim.fault", {{"device", d}, {"fault", "reconnect"}});
+      c.ok("sim.fault", {{"device", d}, {"fault", "clear"}});
   }
 
   // Injects a fault, runs one take, returns {result, manifest}.
@@ -104,6 +104,21 @@ TEST_F(FaultTest, DisconnectedCameraFailsTheTakeAndReconnectRecovers) {
   EXPECT_EQ(c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 60}}, 70000).at("status"), "complete");
 }
 
+TEST_F(FaultTest, CameraLostMidTakeFailsAtOnceNamingIt) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"shot.completed"}}});
+  const std::string id = c.ok("capture.start", {{"expression", "midtake"}}).at("take_id");
+  c.waitEvent("shot.completed", 10000);
+  c.ok("sim.fault", {{"device", "cam0"}, {"fault", "disconnect"}});
+  const json r = c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 60}}, 70000);
+  EXPECT_EQ(r.at("status"), "failed");
+  ASSERT_TRUE(r.contains("error")) << r.dump();
+  EXPECT_EQ(r.at("error").at("device"), "cam0");
+  EXPECT_EQ(r.at("error").at("reason"), "disconnected");
+  const json m = readJson(fs::path(r.at("path").get<std::string>()) / "take.json");
+  EXPECT_EQ(m.at("timing").at("shots_retaken"), 0) << "a lost link is not re-shot";
+}
+
 TEST_F(FaultTest, DisconnectedTriggerFailsTheTakeNamingIt) { expectFailedNaming("trigger", "disconnect", 1); }
 TEST_F(FaultTest, DisconnectedLightFailsTheTakeNamingIt) { expectFailedNaming("leds", "disconnect", 1); }
 TEST_F(FaultTest, DisconnectedPolarizerFailsTheTakeNamingIt) {
@@ -119,7 +134,7 @@ TEST_F(FaultTest, BadFaultRequestsGetTheDocumentedErrors) {
   EXPECT_EQ(e.at("code"), -32602);
   EXPECT_EQ(e.at("data").at("field"), "fault");
   EXPECT_EQ(c.err("sim.fault", {{"device", "cam0"}}).at("data").at("field"), "fault");
-  EXPECT_EQ(c.err("sim.fault", {{"device", "cam0"}, {"fault", "drop_frame"}, {"count", 0}}).at("code"), -32602);
+  EXPECT_EQ(c.err("sim.fault", {{"device", "cam0"}, {"fault", "drop_frame"}, {"count", -1}}).at("code"), -32602);
   EXPECT_EQ(c.err("sim.fault", {{"device", "leds"}, {"fault", "stuck"}}).at("code"), -32602);
 }
 

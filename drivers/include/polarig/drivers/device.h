@@ -93,6 +93,9 @@ class Device {
   Status recover();
   Status injectFault(const std::string& fault, int count);
   void setStateListener(StateListener l);
+  // Asks the back end whether its link is up; a lost link moves the device to
+  // Disconnected. (A camera's lost stream shows only as frames that stop.)
+  bool linkUp();
 
   // {id, kind, backend, state, info, counters} as devices.list returns it.
   nlohmann::json describe() const;

@@ -91,6 +91,7 @@ enum class StopRequest { None, AfterShot, Abort, Interrupt };
 struct SequencerCounters {
   std::uint64_t frames_dropped = 0;     // late, corrupt, no buffer, inbox full
   std::uint64_t frames_unexpected = 0;  // arrived outside any shot
+  std::uint64_t inbox_overflow = 0;     // frames the full inbox refused
   std::uint64_t shots_retaken = 0;
   std::vector<double> trigger_error_us; // last take: actual - deadline per shot
 };
