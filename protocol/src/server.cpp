@@ -36,6 +36,7 @@
 #include <spdlog/spdlog.h>
 
 #include "jsonrpc.h"
+#include "polarig/common/clock.h"
 
 namespace polarig::protocol {
 namespace {
@@ -57,17 +58,6 @@ constexpr auto kAcceptRetry = std::chrono::milliseconds(100);
 constexpr std::string_view kSubscribe = "events.subscribe";
 constexpr std::string_view kUnsubscribe = "events.unsubscribe";
 
-std::string isoTime(std::chrono::system_clock::time_point t) {
-  const auto ms = std::chrono::duration_cast<std::chrono::milliseconds>(t.time_since_epoch()).count();
-  const std::time_t secs = static_cast<std::time_t>(ms / 1000);
-  std::tm tm{};
-  gmtime_r(&secs, &tm);
-  char buf[48];
-  std::snprintf(buf, sizeof buf, "%04d-%02d-%02dT%02d:%02d:%02d.%03dZ", tm.tm_year + 1900,
-                tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec,
-                static_cast<int>(ms % 1000));
-  return buf;
-}
 
 std::int64_t monotonicNs() {
   return std::chrono::duration_cast<std::chrono::nanoseconds>(
@@ -612,7 +602,7 @@ void Connection::flush() {
                                {"method", "event"},
                                {"params",
                                 {{"seq", last_dropped},
-                                 {"time", isoTime(now)},
+                                 {"time", isoUtc(now)},
                                  {"time_ns", monotonicNs()},
                                  {"type", "events.dropped"},
                                  {"count", dropped},
@@ -880,7 +870,7 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
       if (!sub->matches(type)) continue;
       if (!line) {
         params["seq"] = seq;
-        params["time"] = isoTime(std::chrono::system_clock::now());
+        params["time"] = isoUtc(std::chrono::system_clock::now());
         params["time_ns"] = monotonicNs();
         line = std::make_shared<const std::string>(toLine(event));
       }

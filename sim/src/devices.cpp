@@ -1,6 +1,7 @@
 // The sim light, polarizer and trigger: thin front ends that record what they
 // were told into the shared World, with fault injection.
 #include <memory>
+#include <set>
 
 #include "faults.h"
 #include "sim_backends.h"
@@ -10,13 +11,14 @@ namespace {
 
 constexpr int kSlowFactor = 10;
 
-// Light controller. Settle latency = DeviceConfig.timing.latency_ns.
-// Thread-safety: thread-safe.
-class SimLight final : public drivers::LightBackend {
+// What every sim front end shares: its World, its counters and faults, and
+// the lifecycle hooks, which only a simulated disconnect can make fail.
+template <typename Role>
+class SimDevice : public Role {
  public:
-  SimLight(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
-      : world_(std::move(world)), id_(c.id), settle_ns_(c.timing.latency_ns),
-        faults_(c.id, "light", {"timeout", "slow"}, counters_) {}
+  SimDevice(std::shared_ptr<World> world, const drivers::DeviceConfig& c, const char* kind,
+            std::set<std::string> faults)
+      : world_(std::move(world)), id_(c.id), faults_(c.id, kind, std::move(faults), counters_) {}
   Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
 
   Status open() override {
@@ -30,11 +32,25 @@ class SimLight final : public drivers::LightBackend {
   }
   bool disconnected() const override { return faults_.disconnected(); }
   Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+  nlohmann::json counters() const override { return counters_.toJson(); }
+
+ protected:
+  std::shared_ptr<World> world_;
+  std::string id_;
+  drivers::Counters counters_;
+  FaultSet faults_;
+};
+
+// Light controller. Settle latency = DeviceConfig.timing.latency_ns.
+// Thread-safety: thread-safe.
+class SimLight final : public SimDevice<drivers::LightBackend> {
+ public:
+  SimLight(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
+      : SimDevice(std::move(world), c, "light", {"timeout", "slow"}), settle_ns_(c.timing.latency_ns) {}
   nlohmann::json info() const override {
     return {{"model", "polarig sim light"}, {"leds", world_->leds().size()},
             {"settle_ms", nsToMs(settle_ns_)}, {"faults_armed", faults_.armedJson()}};
   }
-  nlohmann::json counters() const override { return counters_.toJson(); }
 
   Status setPattern(const Pattern& pattern, const std::vector<float>& intensities) override {
     if (faults_.disconnected()) return faults_.disconnectedError("set_pattern");
@@ -47,38 +63,20 @@ class SimLight final : public drivers::LightBackend {
   }
 
  private:
-  std::shared_ptr<World> world_;
-  std::string id_;
   TimeNs settle_ns_;
-  drivers::Counters counters_;
-  FaultSet faults_;
 };
 
 // Polarizer. Switch time = DeviceConfig.timing.latency_ns.
 // Thread-safety: thread-safe.
-class SimPolarizer final : public drivers::PolarizerBackend {
+class SimPolarizer final : public SimDevice<drivers::PolarizerBackend> {
  public:
   SimPolarizer(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
-      : world_(std::move(world)), id_(c.id), switch_ns_(c.timing.latency_ns),
-        faults_(c.id, "polarizer", {"stuck", "timeout", "slow"}, counters_) {}
-  Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
-
-  Status open() override {
-    if (faults_.disconnected()) return faults_.disconnectedError("open");
-    return {};
-  }
-  void close() override {}
-  Status recover() override {
-    if (faults_.disconnected()) return faults_.disconnectedError("recover");
-    return {};
-  }
-  bool disconnected() const override { return faults_.disconnected(); }
-  Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+      : SimDevice(std::move(world), c, "polarizer", {"stuck", "timeout", "slow"}),
+        switch_ns_(c.timing.latency_ns) {}
   nlohmann::json info() const override {
     return {{"model", "polarig sim polarizer"}, {"switch_ms", nsToMs(switch_ns_)},
             {"faults_armed", faults_.armedJson()}};
   }
-  nlohmann::json counters() const override { return counters_.toJson(); }
 
   Status moveTo(Polarization target) override {
     if (faults_.disconnected()) return faults_.disconnectedError("move");
@@ -98,36 +96,17 @@ class SimPolarizer final : public drivers::PolarizerBackend {
   }
 
  private:
-  std::shared_ptr<World> world_;
-  std::string id_;
   TimeNs switch_ns_;
-  drivers::Counters counters_;
-  FaultSet faults_;
 };
 
 // Trigger output: a pulse on the World's bus. Thread-safety: thread-safe.
-class SimTrigger final : public drivers::TriggerBackend {
+class SimTrigger final : public SimDevice<drivers::TriggerBackend> {
  public:
   SimTrigger(std::shared_ptr<World> world, const drivers::DeviceConfig& c)
-      : world_(std::move(world)), id_(c.id),
-        faults_(c.id, "trigger", {"timeout", "drop_pulse"}, counters_) {}
-  Status configure(const drivers::DeviceConfig& c) { return faults_.armFromConfig(c.params, c.where); }
-
-  Status open() override {
-    if (faults_.disconnected()) return faults_.disconnectedError("open");
-    return {};
-  }
-  void close() override {}
-  Status recover() override {
-    if (faults_.disconnected()) return faults_.disconnectedError("recover");
-    return {};
-  }
-  bool disconnected() const override { return faults_.disconnected(); }
-  Status injectFault(const std::string& fault, int count) override { return faults_.arm(fault, count); }
+      : SimDevice(std::move(world), c, "trigger", {"timeout", "drop_pulse"}) {}
   nlohmann::json info() const override {
     return {{"model", "polarig sim trigger"}, {"faults_armed", faults_.armedJson()}};
   }
-  nlohmann::json counters() const override { return counters_.toJson(); }
 
   Result<TimeNs> fire() override {
     if (faults_.disconnected()) return faults_.disconnectedError("fire");
@@ -140,11 +119,6 @@ class SimTrigger final : public drivers::TriggerBackend {
     return t;
   }
 
- private:
-  std::shared_ptr<World> world_;
-  std::string id_;
-  drivers::Counters counters_;
-  FaultSet faults_;
 };
 
 template <typename Impl, typename Base>

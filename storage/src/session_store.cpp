@@ -49,20 +49,8 @@ bool safeComponent(std::string_view s) {
 
 bool validName(std::string_view s) { return isValidName(s) && safeComponent(s); }
 
-std::string utcIso(std::chrono::system_clock::time_point t) {
-  const auto ms =
-      std::chrono::duration_cast<std::chrono::milliseconds>(t.time_since_epoch()).count();
-  const std::time_t secs = static_cast<std::time_t>(ms / 1000);
-  std::tm tm{};
-  gmtime_r(&secs, &tm);
-  char buf[64];
-  std::snprintf(buf, sizeof buf, "%04d-%02d-%02dT%02d:%02d:%02d.%03dZ", tm.tm_year + 1900,
-                tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec,
-                static_cast<int>(ms % 1000));
-  return buf;
-}
 
-std::string utcNow() { return utcIso(std::chrono::system_clock::now()); }
+std::string utcNow() { return isoUtc(std::chrono::system_clock::now()); }
 
 std::string compactUtc(std::chrono::system_clock::time_point t) {
   const std::time_t secs = std::chrono::system_clock::to_time_t(t);

@@ -5,26 +5,12 @@
 namespace polarig::simtest {
 namespace {
 
-class BadInputTest : public ::testing::Test {
+class BadInputTest : public DaemonTest {
  protected:
-  void SetUp() override {
-    dir_ = makeTempDir();
-    daemon_ = std::make_unique<Daemon>(dir_);
-    daemon_->start();
-  }
   void TearDown() override {
-    ASSERT_TRUE(daemon_->alive()) << daemon_->logText();
-    Conn c(daemon_->socket());
-    c.ok("rig.status");
-    EXPECT_EQ(daemon_->stop(), 0);
-    for (const auto& p : listTree(dir_)) {
-      const bool ok = p.rfind("data", 0) == 0 || p == "polarigd.log" || p == "polarigd.sock";
-      EXPECT_TRUE(ok) << "unexpected file outside the storage root: " << p;
-    }
-    fs::remove_all(dir_);
+    ASSERT_TRUE(daemon_->alive()) << daemon_->logText();  // the daemon lives on
+    DaemonTest::TearDown();
   }
-  fs::path dir_;
-  std::unique_ptr<Daemon> daemon_;
 };
 
 TEST_F(BadInputTest, MalformedJsonIsAParseError) {

@@ -7,27 +7,8 @@
 namespace polarig::simtest {
 namespace {
 
-class CaptureTest : public ::testing::Test {
+class CaptureTest : public DaemonTest {
  protected:
-  void SetUp() override {
-    dir_ = makeTempDir();
-    daemon_ = std::make_unique<Daemon>(dir_);
-    daemon_->start();
-  }
-  void TearDown() override {
-    if (daemon_->alive()) {
-      Conn c(daemon_->socket());
-      EXPECT_EQ(c.ok("rig.status").value("state", ""), c.ok("rig.status").value("state", ""));
-    }
-    EXPECT_EQ(daemon_->stop(), 0) << daemon_->logText();
-    // Nothing outside the storage root but the socket and the log.
-    for (const auto& p : listTree(dir_)) {
-      const bool ok = p.rfind("data", 0) == 0 || p == "polarigd.log" || p == "polarigd.sock" || p == "rig.json";
-      EXPECT_TRUE(ok) << "unexpected file outside the storage root: " << p;
-    }
-    fs::remove_all(dir_);
-  }
-
   json openSession(Conn& c, const std::string& subject = "emily") {
     return c.ok("session.open", {{"subject", subject}, {"operator", "test"}});
   }
@@ -47,9 +28,6 @@ class CaptureTest : public ::testing::Test {
     for (const auto& p : listTree(take_dir))
       EXPECT_EQ(p.find(".tmp"), std::string::npos) << "temporary file left behind: " << p;
   }
-
-  fs::path dir_;
-  std::unique_ptr<Daemon> daemon_;
 };
 
 TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
@@ -79,10 +57,20 @@ TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
   ASSERT_EQ(m.at("shots").size(), 15u);
   std::set<int> indices;
   for (const auto& shot : m.at("shots")) {
-    indices.insert(shot.at("index").get<int>());
+    const int index = shot.at("index").get<int>();
+    indices.insert(index);
     EXPECT_TRUE(shot.contains("trigger_time_ns"));
     ASSERT_EQ(shot.at("frames").size(), 2u);
-    for (const auto& f : shot.at("frames")) EXPECT_TRUE(f.contains("timestamp_ns"));
+    // frames/<camera>/<II>_<pattern token>_<polarization>.pgm (SESSION_FORMAT.md)
+    std::string token = shot.at("pattern").get<std::string>();
+    if (token.size() == 2) token[1] = token[1] == '+' ? 'p' : 'm';
+    char stem[64];
+    std::snprintf(stem, sizeof stem, "%02d_%s_%s.pgm", index, token.c_str(),
+                  shot.at("polarization").get<std::string>().c_str());
+    for (const auto& f : shot.at("frames")) {
+      EXPECT_TRUE(f.contains("timestamp_ns"));
+      EXPECT_EQ(f.at("file").get<std::string>(), "frames/" + f.at("camera").get<std::string>() + "/" + stem);
+    }
   }
   EXPECT_EQ(indices.size(), 15u);
   expectFramesOnDisk(take_dir);
@@ -94,7 +82,6 @@ TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
   EXPECT_EQ(img.type(), CV_16UC1);
   EXPECT_EQ(img.cols, m.at("cameras")[0].at("width").get<int>());
   EXPECT_EQ(img.rows, m.at("cameras")[0].at("height").get<int>());
-  EXPECT_EQ(fs::path(first).filename().string().substr(0, 3), fs::path(first).filename().string().substr(0, 3));
 
   for (const char* cam : {"cam0", "cam1"})
     for (const char* f : {"normal.exr", "albedo_diffuse.exr", "albedo_specular.exr", "mask.png"})

@@ -233,4 +233,29 @@ inline std::vector<std::string> listTree(const fs::path& dir) {
   return out;
 }
 
+// One fresh daemon per test. After the test it must still answer, stop cleanly
+// on SIGTERM, and have written nothing outside its storage root.
+class DaemonTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = makeTempDir();
+    daemon_ = std::make_unique<Daemon>(dir_);
+    daemon_->start();
+  }
+  void TearDown() override {
+    if (daemon_->alive()) {
+      Conn c(daemon_->socket());
+      c.ok("rig.status");
+    }
+    EXPECT_EQ(daemon_->stop(), 0) << daemon_->logText();
+    for (const auto& p : listTree(dir_)) {
+      const bool ok = p.rfind("data", 0) == 0 || p == "polarigd.log" || p == "polarigd.sock";
+      EXPECT_TRUE(ok) << "unexpected file outside the storage root: " << p;
+    }
+    fs::remove_all(dir_);
+  }
+  fs::path dir_;
+  std::unique_ptr<Daemon> daemon_;
+};
+
 }  // namespace polarig::simtest

@@ -8,6 +8,8 @@
 #include <functional>
 #include <mutex>
 #include <set>
+#include <string>
+#include <chrono>
 
 namespace polarig {
 
@@ -16,6 +18,10 @@ using TimeNs = std::int64_t;  // nanoseconds on CLOCK_MONOTONIC (or manual time)
 constexpr TimeNs kMillisecond = 1'000'000;
 constexpr TimeNs kMicrosecond = 1'000;
 constexpr TimeNs kSecond = 1'000'000'000;
+
+// "2026-12-12T14:38:00.123Z": UTC wall-clock time to the millisecond, the one
+// format of times in files and events.
+std::string isoUtc(std::chrono::system_clock::time_point t);
 
 inline TimeNs msToNs(double ms) { return static_cast<TimeNs>(ms * 1e6); }
 inline double nsToMs(TimeNs ns) { return static_cast<double>(ns) / 1e6; }
