@@ -15,6 +15,7 @@
 #include "context.h"
 #include "polarig/cli/format.h"
 #include "polarig/common/socket_path.h"
+#include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::cli {
 
@@ -470,6 +471,55 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
         return p;
       },
       formatResult);
+
+  // reconstruct: offline, no daemon (SESSION_FORMAT.md "Reconstruction outputs").
+  std::string recon_dir, recon_camera;
+  int recon_threads = 2;
+  auto* recon = app.add_subcommand("reconstruct", "normal and albedo maps of a take on disk (no daemon)");
+  recon->add_option("TAKE_DIR", recon_dir, "the take directory (holds take.json)")->required();
+  auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
+  recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
+      ->check(CLI::PositiveNumber);
+  recon->callback([&, recon_cam_opt] {
+    action = [&, recon_cam_opt](Context& ctx) {
+      reconstruction::ReconOptions o;
+      if (recon_cam_opt->count()) o.camera = recon_camera;
+      o.threads = recon_threads;
+      auto r = reconstruction::reconstructTake(recon_dir, o);
+      if (!r) {
+        // One line naming the file or shot; bad input is exit status 2.
+        ctx.err() << "polarig: reconstruct: " << r.error().message << "\n";
+        return kExitUsage;
+      }
+      const json result = {{"outputs", r.value().outputs}, {"metrics", r.value().metrics},
+                           {"seconds", r.value().seconds}};
+      ctx.print(result, [](const json& j) {
+        std::ostringstream os;
+        for (const auto& [cam, dirs] : j.at("outputs").items()) {
+          const json& m = j.at("metrics").at("cameras").at(cam);
+          os << cam << ": " << dirs.value("dir", "") << "\n";
+          char line[200];
+          std::snprintf(line, sizeof line, "  valid %.1f %%, saturated %.2f %%, specular negative %.2f %%",
+                        100 * m.value("valid_fraction", 0.0), 100 * m.value("saturated_fraction", 0.0),
+                        100 * m.value("specular_negative_fraction", 0.0));
+          os << line;
+          const json& motion = m.at("motion").at("score");
+          if (motion.is_number()) os << ", motion " << motion.get<double>();
+          os << "\n";
+        }
+        if (j.at("metrics").value("retake_advised", false)) {
+          os << "retake advised:";
+          for (const auto& reason : j.at("metrics").at("reasons")) os << " " << reason.get<std::string>() << ";";
+          os << "\n";
+        }
+        char t[64];
+        std::snprintf(t, sizeof t, "done in %.2f s\n", j.value("seconds", 0.0));
+        os << t;
+        return os.str();
+      });
+      return kExitOk;
+    };
+  });
 
   try {
     app.parse(argc, argv);

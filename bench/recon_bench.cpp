@@ -1,0 +1,215 @@
+// Reconstruction speed: one 12 MP camera (4096x3000, 12 bit) of a 15-shot
+// polarized-gradient take, an analytic sphere rendered here (the sim's
+// renderer is not reachable from the library). Reports the per-pixel work
+// (reconstructCamera) in ms, the ratio to a memory-bandwidth bound measured
+// in the same run (bytes the per-pixel work reads and writes / memcpy
+// bandwidth), and the whole reconstructTake with PGM decoding and EXR/PNG
+// writing, medians of several runs.
+//
+//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H]
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "bench_util.h"
+#include "polarig/reconstruction/reconstruct.h"
+
+using namespace polarig;
+using namespace polarig::reconstruction;
+namespace fs = std::filesystem;
+
+namespace {
+
+double nowMs() {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+// Frontal pinhole camera at z = 1 m looking at -z (the sim rig's convention).
+CameraInfo camera(int w, int h) {
+  CameraInfo c;
+  c.id = "cam0";
+  c.width = w;
+  c.height = h;
+  c.bit_depth = 12;
+  c.black_level = 64;
+  c.fx = c.fy = 2900.0 * w / 1024.0;
+  c.cx = (w - 1) / 2.0;
+  c.cy = (h - 1) / 2.0;
+  c.rotation = {1, 0, 0, 0, -1, 0, 0, 0, -1};
+  c.translation = {0, 0, 1};
+  return c;
+}
+
+// A sphere of radius 0.12 m with the sim's closed-form shading and no noise.
+std::vector<ShotFrame> renderSphere(const CameraInfo& c) {
+  const char* names[] = {"full", "x+", "x-", "y+", "y-", "z+", "z-"};
+  std::vector<std::pair<std::string, Polarization>> defs{{"dark", Polarization::Cross}};
+  for (Polarization p : {Polarization::Cross, Polarization::Parallel})
+    for (const char* n : names) defs.push_back({n, p});
+  std::vector<ShotFrame> shots(defs.size());
+  for (std::size_t s = 0; s < defs.size(); ++s) {
+    shots[s].index = static_cast<int>(s);
+    shots[s].pattern = parsePattern(defs[s].first, 0).value();
+    shots[s].polarization = defs[s].second;
+    shots[s].image.create(c.height, c.width, CV_16UC1);
+    shots[s].file = "frames/cam0/" + ShotSpec{shots[s].pattern, shots[s].polarization}.fileStem(static_cast<int>(s)) + ".pgm";
+  }
+  const double g = 1.2 * (4095 - 64), R = 0.12, m = 40, cm = (m + 1) / (m + 2);
+  for (int y = 0; y < c.height; ++y)
+    for (int x = 0; x < c.width; ++x) {
+      // Ray from (0,0,1) through the pixel, in the rig frame (R maps y,z flips).
+      double dx = (x - c.cx) / c.fx, dy = -(y - c.cy) / c.fy, dz = -1;
+      const double l = std::sqrt(dx * dx + dy * dy + dz * dz);
+      dx /= l, dy /= l, dz /= l;
+      const double b = dz * 1.0, disc = b * b - (1.0 - R * R);
+      double n[3] = {0, 0, 0}, r[3] = {0, 0, 0}, rho = 0, ks = 0;
+      const bool hit = disc > 0;
+      if (hit) {
+        const double t = -b - std::sqrt(disc);
+        const double p[3] = {t * dx, t * dy, 1 + t * dz};
+        for (int k = 0; k < 3; ++k) n[k] = p[k] / R;
+        const double v[3] = {-dx, -dy, -dz};
+        const double nv = n[0] * v[0] + n[1] * v[1] + n[2] * v[2];
+        for (int k = 0; k < 3; ++k) r[k] = 2 * nv * n[k] - v[k];
+        rho = 0.55 + 0.2 * std::sin(40 * p[0]) * std::cos(30 * p[1]);
+        ks = 0.12;
+      }
+      for (std::size_t s = 0; s < shots.size(); ++s) {
+        const Pattern& P = shots[s].pattern;
+        double a = P.kind == Pattern::Kind::Dark ? 0 : (P.kind == Pattern::Kind::Full ? 1 : 0.5), bn = 0, br = 0;
+        if (P.kind == Pattern::Kind::Gradient) {
+          bn = 0.5 * P.sign * n[P.axis];
+          br = 0.5 * P.sign * r[P.axis];
+        }
+        double rad = 0.01;
+        if (hit && P.kind != Pattern::Kind::Dark)
+          rad += rho * (a + 2.0 / 3.0 * bn) / 2 + (shots[s].polarization == Polarization::Parallel ? ks * (a + cm * br) : 0);
+        shots[s].image.at<std::uint16_t>(y, x) = static_cast<std::uint16_t>(std::min(4095.0, g * rad + 64.5));
+      }
+    }
+  return shots;
+}
+
+double memcpyGBps(std::size_t bytes, int runs) {
+  std::vector<char> a(bytes, 1), b(bytes, 2);
+  std::vector<double> gbps;
+  for (int i = 0; i < runs; ++i) {
+    const double t0 = nowMs();
+    std::memcpy(b.data(), a.data(), bytes);
+    const double ms = nowMs() - t0;
+    gbps.push_back(2.0 * static_cast<double>(bytes) / (ms * 1e6));  // read + write
+    a[static_cast<std::size_t>(i)] = b[static_cast<std::size_t>(i) + 1];
+  }
+  return bench::median(gbps);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"reconstruction benchmark"};
+  int runs = 5, threads = 2, width = 4096, height = 3000;
+  std::string dir = (fs::temp_directory_path() / ("polarig-reconbench-" + std::to_string(getpid()))).string();
+  app.add_option("--runs", runs, "runs per figure (medians)");
+  app.add_option("--threads", threads, "ReconOptions::threads");
+  app.add_option("--width", width);
+  app.add_option("--height", height);
+  std::string exr = "zip";
+  app.add_option("--exr", exr, "EXR compression for the I/O figure: none, rle, zips, zip, piz");
+  app.add_option("--dir", dir, "where the take is written for the I/O figure");
+  CLI11_PARSE(app, argc, argv);
+
+  const CameraInfo cam = camera(width, height);
+  std::printf("reconstruction benchmark: 1 camera %dx%d (%.1f MP), 12 bit, polarized-gradient-15 (15 shots), %d threads\n",
+              width, height, width * height / 1e6, threads);
+  std::printf("machine: %s\n", bench::machineLine().c_str());
+  std::printf("command: %s --runs %d --threads %d --width %d --height %d --exr %s\n", argv[0], runs, threads, width,
+              height, exr.c_str());
+  const double r0 = nowMs();
+  const auto shots = renderSphere(cam);
+  std::printf("rendered the take in %.0f ms\n", nowMs() - r0);
+
+  ReconOptions opt;
+  opt.threads = threads;
+  opt.exr_compression = exr;
+  std::vector<double> per_pixel, motion, wall, cold;
+  CameraMaps maps;  // reused across runs, as a long-lived worker would
+  for (int i = 0; i < runs + 1; ++i) {
+    const double t0 = nowMs();
+    Status st = reconstructCameraInto(cam, shots, {}, opt, maps);
+    const double ms = nowMs() - t0;
+    if (!st) {
+      std::fprintf(stderr, "reconstructCamera: %s\n", st.error().message.c_str());
+      return 1;
+    }
+    if (i == 0) {  // first run: fresh output memory (page faults)
+      cold.push_back(ms);
+      continue;
+    }
+    wall.push_back(ms);
+    per_pixel.push_back(maps.info["timing"]["per_pixel_ms"].get<double>());
+    motion.push_back(maps.info["timing"]["motion_ms"].get<double>());
+  }
+  {
+    std::vector<double> fresh;
+    for (int i = 0; i < std::max(1, runs / 2); ++i) {
+      const double t0 = nowMs();
+      auto r = reconstructCamera(cam, shots, {}, opt);
+      fresh.push_back(nowMs() - t0);
+      if (!r) return 1;
+    }
+    std::printf("reconstructCamera, fresh output buffers each call: median %.1f ms\n", bench::median(fresh));
+  }
+  const double px = static_cast<double>(width) * height;
+  // Read: 15 shots x 2 bytes; written: 2 normals x 12 + 2 albedos x 4 + mask 1.
+  const double bytes = px * (15 * 2 + 2 * 12 + 2 * 4 + 1);
+  const double bw = memcpyGBps(512u << 20, std::max(3, runs));
+  const double bound_ms = bytes / (bw * 1e6);
+  std::printf("memcpy bandwidth (512 MiB, read+write counted): %.2f GB/s\n", bw);
+  std::printf("per-pixel work: %.1f MB read+written, bound %.1f ms\n", bytes / 1e6, bound_ms);
+  std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f\n", bench::median(per_pixel),
+              bench::median(per_pixel) / bound_ms);
+  std::printf("motion check:                 median %.1f ms\n", bench::median(motion));
+  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target < 1000 ms)\n", bench::median(wall));
+
+  // With I/O: the take on disk, then reconstructTake (decode, compute, write EXR/PNG, rename).
+  fs::create_directories(fs::path(dir) / "frames/cam0");
+  nlohmann::json m = {{"format", "polarig.take/1"}, {"take_id", "001-bench"}, {"leds", nlohmann::json::array()}};
+  m["cameras"] = {{{"id", "cam0"}, {"width", width}, {"height", height}, {"bit_depth", 12}, {"black_level", 64},
+                   {"intrinsics", {{"fx", cam.fx}, {"fy", cam.fy}, {"cx", cam.cx}, {"cy", cam.cy}}},
+                   {"rotation", cam.rotation}, {"translation", cam.translation}}};
+  m["shots"] = nlohmann::json::array();
+  for (const auto& s : shots) {
+    cv::imwrite((fs::path(dir) / s.file).string(), s.image);
+    m["shots"].push_back({{"index", s.index}, {"pattern", s.pattern.name()}, {"polarization", toString(s.polarization)},
+                          {"frames", {{{"camera", "cam0"}, {"file", s.file}}}}});
+  }
+  std::ofstream(fs::path(dir) / "take.json") << m.dump();
+  std::vector<double> total, load, compute, write;
+  for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
+    auto r = reconstructTake(dir, opt);
+    if (!r) {
+      std::fprintf(stderr, "reconstructTake: %s\n", r.error().message.c_str());
+      return 1;
+    }
+    const auto& t = r.value().metrics["cameras"]["cam0"]["timing_ms"];
+    total.push_back(r.value().seconds * 1000);
+    load.push_back(t["load"].get<double>());
+    compute.push_back(t["compute"].get<double>());
+    write.push_back(t["write"].get<double>());
+  }
+  std::printf("reconstructTake with I/O:     median %.0f ms (decode 15 PGM %.0f, compute %.0f, write EXR (%s) + PNG + fsync %.0f)\n",
+              bench::median(total), bench::median(load), bench::median(compute), exr.c_str(), bench::median(write));
+  fs::remove_all(dir);
+  std::printf("result: %s\n", bench::median(wall) < 1000 ? "within target" : "OUTSIDE target");
+  return 0;
+}

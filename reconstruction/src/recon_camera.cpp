@@ -1,0 +1,563 @@
+// The per-pixel work of one camera: rows split into one band per thread, each
+// row in chunks of kChunk pixels through plain float scratch arrays so every
+// loop is a straight pass g++ vectorises (this file is built with -O3
+// -fno-math-errno, see CMakeLists.txt). No allocation per pixel, no virtual calls.
+#include <sys/mman.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <thread>
+#include <vector>
+
+#include <opencv2/imgproc.hpp>
+
+#include "plan.h"
+#include "polarig/reconstruction/reconstruct.h"
+
+namespace polarig::reconstruction {
+namespace {
+
+using detail::Lin;
+using detail::Plan;
+using nlohmann::json;
+
+constexpr int kChunk = 512;  // pixels per pass: ~25 float arrays stay in L1/L2
+constexpr int kMotionBlock = 4;  // motion residuals on 4x4 block means (noise / 4)
+
+enum Flag : std::uint8_t { kNoSignal = 1, kSaturated = 2, kSpecularNegative = 4, kZeroVector = 8 };
+
+double nowMs() {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+// out = sum c_k b_k over one chunk.
+void linComb(float* __restrict out, const Lin& lin, float* const* bufs, int n) {
+  if (lin.empty()) {
+    std::fill(out, out + n, 0.0f);
+    return;
+  }
+  {
+    const float c = lin[0].c;
+    const float* __restrict b = bufs[lin[0].buf];
+    for (int i = 0; i < n; ++i) out[i] = c * b[i];
+  }
+  for (std::size_t t = 1; t < lin.size(); ++t) {
+    const float c = lin[t].c;
+    const float* __restrict b = bufs[lin[t].buf];
+    for (int i = 0; i < n; ++i) out[i] += c * b[i];
+  }
+}
+
+// `val` is the (possibly pre-filtered) value, `raw` the sensor value that
+// tells saturation.
+void toFloat(float* __restrict out, std::uint8_t* __restrict sat, const std::uint16_t* __restrict val,
+             const std::uint16_t* __restrict raw, const float* __restrict dark, std::uint16_t maxv, int n) {
+  for (int i = 0; i < n; ++i) {
+    out[i] = static_cast<float>(val[i]) - dark[i];
+    sat[i] = static_cast<std::uint8_t>(sat[i] | (raw[i] >= maxv ? kSaturated : 0));
+  }
+}
+
+struct Params {
+  float k = 4, inv_epd = 0.25f, rn2 = 4, min_signal = 0, scale = 1;
+  // View ray in the rig frame for pixel (x, y): dir = x * ax + b(y).
+  double rt[9];  // R^T row-major
+  double fx = 1, fy = 1, cx = 0, cy = 0;
+};
+
+struct Outputs {
+  float* nd = nullptr;  // CV_32FC3 (z, y, x)
+  float* ns = nullptr;
+  float* ad = nullptr;
+  float* as = nullptr;
+  std::uint8_t* mask = nullptr;
+  std::size_t stride3 = 0, stride1 = 0;  // floats per row; mask bytes per row == stride1
+};
+
+struct Counts {
+  std::uint64_t valid = 0, no_signal = 0, saturated = 0, specular_negative = 0;
+};
+
+// One thread's rows [y0, y1).
+Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
+               const std::vector<const cv::Mat*>& raws, const cv::Mat* dark,
+               float black, const Params& p, const Outputs& o, int width, std::uint16_t maxv, int y0, int y1) {
+  const int nb = static_cast<int>(plan.bufs.size());
+  // Scratch: one block, carved into arrays of kChunk floats.
+  const int kArrays = nb + 12;
+  std::vector<float> scratch(static_cast<std::size_t>(kArrays) * kChunk);
+  std::vector<float*> bufs(static_cast<std::size_t>(nb));
+  for (int k = 0; k < nb; ++k) bufs[static_cast<std::size_t>(k)] = scratch.data() + static_cast<std::size_t>(k) * kChunk;
+  float* extra = scratch.data() + static_cast<std::size_t>(nb) * kChunk;
+  float* darkrow = extra + 0 * kChunk;
+  float* fc = extra + 1 * kChunk;
+  float* dx = extra + 2 * kChunk;
+  float* dy = extra + 3 * kChunk;
+  float* dz = extra + 4 * kChunk;
+  float* sf = extra + 5 * kChunk;
+  float* sx = extra + 6 * kChunk;
+  float* sy = extra + 7 * kChunk;
+  float* sz = extra + 8 * kChunk;
+  float* pmin = extra + 9 * kChunk;
+  float* okf = extra + 10 * kChunk;
+  std::vector<std::uint8_t> flags_v(kChunk), sat_v(kChunk);
+  std::uint8_t* __restrict flags = flags_v.data();
+  std::uint8_t* __restrict sat = sat_v.data();
+  const bool diffuse = plan.diffuse != detail::DiffuseMethod::None;
+  const bool points = plan.diffuse == detail::DiffuseMethod::Points;
+  const bool specular = plan.specular;
+  const float k = p.k, inv_epd = p.inv_epd, rn2 = p.rn2, min_signal = p.min_signal, scale = p.scale;
+  Counts counts;
+  if (!dark) std::fill(darkrow, darkrow + kChunk, black);
+
+  for (int y = y0; y < y1; ++y) {
+    // View rays of this row: dir(x) = x * a + b.
+    const float ax = static_cast<float>(p.rt[0] / p.fx), ay = static_cast<float>(p.rt[3] / p.fx),
+                az = static_cast<float>(p.rt[6] / p.fx);
+    const double v_cam = (y - p.cy) / p.fy, u0 = -p.cx / p.fx;
+    const float bx = static_cast<float>(p.rt[0] * u0 + p.rt[1] * v_cam + p.rt[2]);
+    const float by = static_cast<float>(p.rt[3] * u0 + p.rt[4] * v_cam + p.rt[5]);
+    const float bz = static_cast<float>(p.rt[6] * u0 + p.rt[7] * v_cam + p.rt[8]);
+    for (int x0 = 0; x0 < width; x0 += kChunk) {
+      const int n = std::min(kChunk, width - x0);
+      if (dark) {
+        const std::uint16_t* __restrict dr = dark->ptr<std::uint16_t>(y) + x0;
+        for (int i = 0; i < n; ++i) darkrow[i] = static_cast<float>(dr[i]);
+      }
+      std::fill(sat, sat + n, std::uint8_t{0});
+      for (int b = 0; b < nb; ++b)
+        toFloat(bufs[static_cast<std::size_t>(b)], sat,
+                images[static_cast<std::size_t>(b)]->ptr<std::uint16_t>(y) + x0,
+                raws[static_cast<std::size_t>(b)]->ptr<std::uint16_t>(y) + x0, darkrow, maxv, n);
+      if (!plan.full_cross.empty()) linComb(fc, plan.full_cross, bufs.data(), n);
+      if (diffuse) {
+        linComb(dx, plan.diffuse_num[0], bufs.data(), n);
+        linComb(dy, plan.diffuse_num[1], bufs.data(), n);
+        linComb(dz, plan.diffuse_num[2], bufs.data(), n);
+      }
+      if (specular) {
+        linComb(sf, plan.specular_full, bufs.data(), n);
+        linComb(sx, plan.specular_num[0], bufs.data(), n);
+        linComb(sy, plan.specular_num[1], bufs.data(), n);
+        linComb(sz, plan.specular_num[2], bufs.data(), n);
+      }
+
+      // Validity. Noise: variance = value / electrons_per_dn + read noise^2.
+      if (points) {
+        const float* __restrict b0 = bufs[static_cast<std::size_t>(plan.point_bufs[0])];
+        for (int i = 0; i < n; ++i) pmin[i] = b0[i];
+        for (std::size_t t = 1; t < plan.point_bufs.size(); ++t) {
+          const float* __restrict bt = bufs[static_cast<std::size_t>(plan.point_bufs[t])];
+          for (int i = 0; i < n; ++i) pmin[i] = std::min(pmin[i], bt[i]);
+        }
+        for (int i = 0; i < n; ++i) {
+          const float f = pmin[i];
+          const float thr = k * std::sqrt(std::max(f, 0.0f) * inv_epd + rn2);
+          flags[i] = static_cast<std::uint8_t>(sat[i] | (f <= thr ? kNoSignal : 0));
+        }
+      } else {
+        for (int i = 0; i < n; ++i) {
+          const float f = fc[i];
+          const float thr = std::max(k * std::sqrt(std::max(f, 0.0f) * inv_epd + rn2), min_signal);
+          flags[i] = static_cast<std::uint8_t>(sat[i] | (f <= thr ? kNoSignal : 0));
+        }
+      }
+      if (diffuse)
+        for (int i = 0; i < n; ++i) {
+          const float l2 = dx[i] * dx[i] + dy[i] * dy[i] + dz[i] * dz[i];
+          flags[i] = static_cast<std::uint8_t>(flags[i] | (l2 > 0.0f ? 0 : kZeroVector));
+        }
+      if (specular)
+        for (int i = 0; i < n; ++i) {
+          const float s = sf[i];
+          const float cross = plan.full_cross.empty() ? 0.0f : fc[i];
+          const float thr = k * std::sqrt(std::max(s + 2.0f * cross, 0.0f) * inv_epd + 2.0f * rn2);
+          const float l2 = sx[i] * sx[i] + sy[i] * sy[i] + sz[i] * sz[i];
+          flags[i] = static_cast<std::uint8_t>(flags[i] | (s < -thr ? kSpecularNegative : 0) |
+                                               (l2 > 0.0f ? 0 : kZeroVector));
+        }
+
+      std::uint8_t* __restrict mrow = o.mask + static_cast<std::size_t>(y) * o.stride1 + x0;
+      for (int i = 0; i < n; ++i) mrow[i] = flags[i] == 0 ? 255 : 0;
+
+      for (int i = 0; i < n; ++i) okf[i] = flags[i] == 0 ? 1.0f : 0.0f;
+      // Planar passes (they vectorise), then one interleaving store each.
+      if (diffuse) {
+        float* __restrict arow = o.ad + static_cast<std::size_t>(y) * o.stride1 + x0;
+        float* __restrict lx = dx;
+        float* __restrict ly = dy;
+        float* __restrict lz = dz;
+        const float* __restrict f = points ? nullptr : fc;
+        for (int i = 0; i < n; ++i) {
+          const float len = std::sqrt(lx[i] * lx[i] + ly[i] * ly[i] + lz[i] * lz[i]);
+          const float inv = okf[i] / (len + 1e-30f);
+          // Gradients: 2 * full cross; point lights: 2 |g| (cross = D / 2).
+          arow[i] = okf[i] * 2.0f * scale * (f ? f[i] : len);
+          lx[i] *= inv;
+          ly[i] *= inv;
+          lz[i] *= inv;
+        }
+        float* __restrict nrow = o.nd + static_cast<std::size_t>(y) * o.stride3 + 3 * static_cast<std::size_t>(x0);
+        for (int i = 0; i < n; ++i) {
+          nrow[3 * i + 0] = lz[i];
+          nrow[3 * i + 1] = ly[i];
+          nrow[3 * i + 2] = lx[i];
+        }
+      }
+      if (specular) {
+        float* __restrict arow = o.as + static_cast<std::size_t>(y) * o.stride1 + x0;
+        float* __restrict qx = sx;
+        float* __restrict qy = sy;
+        float* __restrict qz = sz;
+        const float* __restrict s_full = sf;
+        for (int i = 0; i < n; ++i) {
+          const float xf = static_cast<float>(x0 + i);
+          // v: unit vector from the surface toward the camera = -(view ray).
+          const float rx = xf * ax + bx, ry = xf * ay + by, rz = xf * az + bz;
+          const float vinv = -1.0f / std::sqrt(rx * rx + ry * ry + rz * rz);
+          const float linv = 1.0f / (std::sqrt(qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i]) + 1e-30f);
+          const float hx = qx[i] * linv + rx * vinv, hy = qy[i] * linv + ry * vinv, hz = qz[i] * linv + rz * vinv;
+          const float hinv = okf[i] / (std::sqrt(hx * hx + hy * hy + hz * hz) + 1e-30f);
+          qx[i] = hx * hinv;
+          qy[i] = hy * hinv;
+          qz[i] = hz * hinv;
+          arow[i] = okf[i] * scale * s_full[i];
+        }
+        float* __restrict nrow = o.ns + static_cast<std::size_t>(y) * o.stride3 + 3 * static_cast<std::size_t>(x0);
+        for (int i = 0; i < n; ++i) {
+          nrow[3 * i + 0] = qz[i];
+          nrow[3 * i + 1] = qy[i];
+          nrow[3 * i + 2] = qx[i];
+        }
+      }
+      for (int i = 0; i < n; ++i) {
+        counts.valid += flags[i] == 0;
+        counts.no_signal += (flags[i] & kNoSignal) != 0;
+        counts.saturated += (flags[i] & kSaturated) != 0;
+        counts.specular_negative += (flags[i] & kSpecularNegative) != 0;
+      }
+    }
+  }
+  return counts;
+}
+
+// Fresh output memory costs a page fault per 4 KiB on first touch (on the
+// benchmark VM more than the arithmetic); ask for transparent huge pages on
+// the untouched buffer (THP in "madvise" mode is Debian's default). Advisory:
+// failure changes nothing but speed.
+void adviseHugePages(const cv::Mat& m) {
+  if (m.empty()) return;
+  constexpr std::uintptr_t kHuge = 2u << 20;
+  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
+  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
+  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
+  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
+}
+
+template <typename F>
+void parallelRows(int height, int threads, F&& f) {
+  threads = std::clamp(threads, 1, std::max(1, height));
+  std::vector<std::thread> pool;
+  for (int t = 1; t < threads; ++t)
+    pool.emplace_back([&, t] { f(t, height * t / threads, height * (t + 1) / threads); });
+  f(0, 0, height / threads);
+  for (auto& th : pool) th.join();
+}
+
+double median(std::vector<float>& v) {
+  if (v.empty()) return 0;
+  auto mid = v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2);
+  std::nth_element(v.begin(), mid, v.end());
+  return *mid;
+}
+
+// Read noise from the dark frame: MAD of horizontal neighbour differences
+// (robust to the scene and to hot pixels), / sqrt(2) for the difference.
+double darkNoise(const cv::Mat& dark) {
+  std::vector<float> d;
+  d.reserve(static_cast<std::size_t>(dark.rows / 8 + 1) * static_cast<std::size_t>(dark.cols));
+  for (int y = 0; y < dark.rows; y += 8) {
+    const std::uint16_t* r = dark.ptr<std::uint16_t>(y);
+    for (int x = 0; x + 1 < dark.cols; x += 2)
+      d.push_back(std::abs(static_cast<float>(r[x + 1]) - static_cast<float>(r[x])));
+  }
+  return 1.4826 * median(d) / std::sqrt(2.0);
+}
+
+// Ambient when there is no dark shot: the common level of background pixels
+// (below min_signal in every shot used), which in a light stage see only the
+// stray light every shot shares. 0 when too little background is seen.
+double estimateAmbient(const std::vector<const cv::Mat*>& images, double black, double min_signal_dn,
+                       std::size_t& samples) {
+  std::vector<float> levels;
+  const cv::Mat& first = *images.front();
+  for (int y = 0; y < first.rows; y += 4)
+    for (int x = 0; x < first.cols; x += 4) {
+      double mx = -1e30, sum = 0;
+      for (const cv::Mat* m : images) {
+        const double v = m->ptr<std::uint16_t>(y)[x] - black;
+        mx = std::max(mx, v);
+        sum += v;
+      }
+      if (mx < min_signal_dn) levels.push_back(static_cast<float>(sum / static_cast<double>(images.size())));
+    }
+  samples = levels.size();
+  const std::size_t total = static_cast<std::size_t>((first.rows + 3) / 4) * static_cast<std::size_t>((first.cols + 3) / 4);
+  if (levels.size() < 256 || levels.size() * 100 < total) return 0;
+  return std::max(0.0, median(levels));
+}
+
+// Motion: per complement pair, block residuals (L+ + L-) - L_full over fully
+// valid 4x4 blocks; score = mean |res - median(res)| / mean L_full (the
+// median removes a constant offset such as ambient light counted twice).
+json motionScores(const Plan& plan, const std::vector<ShotFrame>& shots, const cv::Mat& mask, const cv::Mat* dark,
+                  double offset, int threads, double threshold, double& overall, bool& any) {
+  json out = json::object();
+  overall = 0;
+  any = false;
+  const int bw = mask.cols / kMotionBlock, bh = mask.rows / kMotionBlock;
+  for (const auto& m : plan.motion) {
+    const cv::Mat& P = shots[static_cast<std::size_t>(m.plus)].image;
+    const cv::Mat& M = shots[static_cast<std::size_t>(m.minus)].image;
+    const cv::Mat& F = shots[static_cast<std::size_t>(m.full)].image;
+    std::vector<std::vector<float>> res(static_cast<std::size_t>(threads)), full(static_cast<std::size_t>(threads));
+    const int off = static_cast<int>(std::lround(offset));
+    parallelRows(bh, threads, [&](int t, int by0, int by1) {
+      auto& r = res[static_cast<std::size_t>(t)];
+      auto& f = full[static_cast<std::size_t>(t)];
+      // Integer row passes into per-block accumulators (no branch per pixel).
+      std::vector<std::int32_t> acc_r(static_cast<std::size_t>(bw)), acc_f(static_cast<std::size_t>(bw)),
+          acc_m(static_cast<std::size_t>(bw));
+      const int xw = bw * kMotionBlock;
+      for (int by = by0; by < by1; ++by) {
+        std::fill(acc_r.begin(), acc_r.end(), 0);
+        std::fill(acc_f.begin(), acc_f.end(), 0);
+        std::fill(acc_m.begin(), acc_m.end(), 0);
+        for (int yy = by * kMotionBlock; yy < (by + 1) * kMotionBlock; ++yy) {
+          const std::uint8_t* mr = mask.ptr<std::uint8_t>(yy);
+          const std::uint16_t *pr = P.ptr<std::uint16_t>(yy), *nr = M.ptr<std::uint16_t>(yy),
+                              *fr = F.ptr<std::uint16_t>(yy);
+          const std::uint16_t* dr = dark ? dark->ptr<std::uint16_t>(yy) : nullptr;
+          for (int x = 0; x < xw; ++x) {
+            const int d = dr ? dr[x] : off;
+            const std::size_t b = static_cast<std::size_t>(x / kMotionBlock);
+            acc_r[b] += pr[x] + nr[x] - fr[x] - d;
+            acc_f[b] += fr[x] - d;
+            acc_m[b] += mr[x] != 0;
+          }
+        }
+        for (int bx = 0; bx < bw; ++bx) {
+          if (acc_m[static_cast<std::size_t>(bx)] != kMotionBlock * kMotionBlock) continue;
+          r.push_back(static_cast<float>(acc_r[static_cast<std::size_t>(bx)]));
+          f.push_back(static_cast<float>(acc_f[static_cast<std::size_t>(bx)]));
+        }
+      }
+    });
+    std::vector<float> r, f;
+    for (int t = 0; t < threads; ++t) {
+      r.insert(r.end(), res[static_cast<std::size_t>(t)].begin(), res[static_cast<std::size_t>(t)].end());
+      f.insert(f.end(), full[static_cast<std::size_t>(t)].begin(), full[static_cast<std::size_t>(t)].end());
+    }
+    const std::string key = std::string(1, "xyz"[m.axis]) + "/" + toString(m.polarization);
+    if (r.empty()) {
+      out[key] = nullptr;
+      continue;
+    }
+    double sum_f = 0;
+    for (float v : f) sum_f += v;
+    std::vector<float> tmp = r;
+    const double med = median(tmp);
+    double dev = 0;
+    for (float v : r) dev += std::abs(v - med);
+    const double score = sum_f > 0 ? dev / sum_f : 0;
+    out[key] = score;
+    overall = std::max(overall, score);
+    any = true;
+  }
+  (void)threshold;
+  return out;
+}
+
+}  // namespace
+
+Result<CameraMaps> reconstructCamera(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
+                                     const std::vector<Vec3>& leds, const ReconOptions& opt) {
+  CameraMaps maps;
+  if (Status st = reconstructCameraInto(cam, shots, leds, opt, maps); !st) return std::move(st).error();
+  return maps;
+}
+
+Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
+                             const std::vector<Vec3>& leds, const ReconOptions& opt, CameraMaps& maps) {
+  const double t0 = nowMs();
+  if (shots.empty()) return paramError("shots", "no_shots", "camera " + cam.id + ": no shots to reconstruct");
+  for (const ShotFrame& s : shots) {
+    if (s.image.type() != CV_16UC1)
+      return paramError("frames", "bad_image", s.file + ": not a 1-channel 16-bit image");
+    if (s.image.cols != cam.width || s.image.rows != cam.height)
+      return paramError("frames", "size_mismatch",
+                        "sizes differ: " + s.file + " is " + std::to_string(s.image.cols) + "x" +
+                            std::to_string(s.image.rows) + ", camera " + cam.id + " is " +
+                            std::to_string(cam.width) + "x" + std::to_string(cam.height));
+  }
+  auto planned = detail::makePlan(shots, leds);
+  if (!planned) return std::move(planned).error();
+  const Plan& plan = planned.value();
+
+  const int bits = std::clamp(cam.bit_depth, 1, 16);
+  const std::uint16_t maxv = static_cast<std::uint16_t>((1u << bits) - 1u);
+  const double full_scale = maxv;
+  const cv::Mat* dark = plan.dark >= 0 ? &shots[static_cast<std::size_t>(plan.dark)].image : nullptr;
+  const cv::Mat* raw_dark = dark;
+  std::vector<const cv::Mat*> images, raws;
+  for (int s : plan.bufs) images.push_back(&shots[static_cast<std::size_t>(s)].image);
+  raws = images;
+  // Optional pre-filter (linear, so it commutes with dark subtraction and the
+  // linear combinations); saturation is still read from the raw frames.
+  std::vector<cv::Mat> smoothed;
+  cv::Mat dark_smoothed;
+  if (opt.smooth_sigma_px > 0) {
+    smoothed.resize(images.size());
+    std::atomic<std::size_t> next{0};
+    parallelRows(std::max(1, opt.threads), std::max(1, opt.threads), [&](int, int, int) {
+      for (std::size_t i; (i = next.fetch_add(1)) < images.size();)
+        cv::GaussianBlur(*images[i], smoothed[i], cv::Size(0, 0), opt.smooth_sigma_px);
+    });
+    for (std::size_t i = 0; i < images.size(); ++i) images[i] = &smoothed[i];
+    if (dark) {
+      cv::GaussianBlur(*dark, dark_smoothed, cv::Size(0, 0), opt.smooth_sigma_px);
+      dark = &dark_smoothed;
+    }
+  }
+
+  Params p;
+  p.k = static_cast<float>(opt.noise_k);
+  p.inv_epd = static_cast<float>(opt.electrons_per_dn > 0 ? 1.0 / opt.electrons_per_dn : 0.0);
+  double rn = opt.read_noise_dn;
+  std::string noise_source = "options.read_noise_dn";
+  if (dark) {
+    rn = darkNoise(*raw_dark);
+    noise_source = "dark frame";
+  }
+  // A dark-subtracted value carries the dark frame's noise too.
+  p.rn2 = static_cast<float>(rn * rn * (dark ? 2.0 : 1.0));
+  p.min_signal = static_cast<float>(opt.min_signal * (full_scale - cam.black_level));
+  p.scale = static_cast<float>(1.0 / full_scale);
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) p.rt[r * 3 + c] = cam.rotation[static_cast<std::size_t>(c * 3 + r)];
+  p.fx = cam.fx;
+  p.fy = cam.fy;
+  p.cx = cam.cx;
+  p.cy = cam.cy;
+
+  double ambient = 0;
+  std::string ambient_source = "dark frame";
+  std::size_t ambient_samples = 0;
+  if (!dark) {
+    ambient = estimateAmbient(images, cam.black_level, p.min_signal, ambient_samples);
+    ambient_source = ambient_samples ? "background pixels" : "none (no background seen)";
+  }
+
+  const bool diffuse = plan.diffuse != detail::DiffuseMethod::None;
+  const int w = cam.width, h = cam.height;
+  maps.mask.create(h, w, CV_8UC1);
+  // create() keeps buffers of the right size: a caller that reuses its
+  // CameraMaps skips the page faults of ~33 bytes per pixel of fresh memory.
+  if (diffuse) {
+    maps.normal_diffuse.create(h, w, CV_32FC3);
+    maps.albedo_diffuse.create(h, w, CV_32FC1);
+  } else {
+    maps.normal_diffuse.release();
+    maps.albedo_diffuse.release();
+  }
+  if (plan.specular) {
+    maps.normal_specular.create(h, w, CV_32FC3);
+    maps.albedo_specular.create(h, w, CV_32FC1);
+  } else {
+    maps.normal_specular.release();
+    maps.albedo_specular.release();
+  }
+  for (const cv::Mat* m : {&maps.normal_diffuse, &maps.albedo_diffuse, &maps.normal_specular,
+                           &maps.albedo_specular, &maps.mask})
+    adviseHugePages(*m);
+  Outputs o;
+  o.nd = diffuse ? maps.normal_diffuse.ptr<float>() : nullptr;
+  o.ad = diffuse ? maps.albedo_diffuse.ptr<float>() : nullptr;
+  o.ns = plan.specular ? maps.normal_specular.ptr<float>() : nullptr;
+  o.as = plan.specular ? maps.albedo_specular.ptr<float>() : nullptr;
+  o.mask = maps.mask.ptr<std::uint8_t>();
+  o.stride3 = 3 * static_cast<std::size_t>(w);
+  o.stride1 = static_cast<std::size_t>(w);
+
+  const int threads = std::max(1, opt.threads);
+  std::vector<Counts> counts(static_cast<std::size_t>(threads));
+  const float black = static_cast<float>(cam.black_level + ambient);
+  parallelRows(h, threads, [&](int t, int y0, int y1) {
+    counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, o, w, maxv, y0, y1);
+  });
+  Counts c;
+  for (const Counts& x : counts) {
+    c.valid += x.valid;
+    c.no_signal += x.no_signal;
+    c.saturated += x.saturated;
+    c.specular_negative += x.specular_negative;
+  }
+  const double t1 = nowMs();
+
+  double motion = 0;
+  bool have_motion = false;
+  json motion_axes = motionScores(plan, shots, maps.mask, raw_dark, cam.black_level + ambient, threads,
+                                  opt.motion_retake_threshold, motion, have_motion);
+  const double t2 = nowMs();
+
+  const double npx = static_cast<double>(w) * h;
+  json metrics = {{"valid_fraction", c.valid / npx},
+                  {"no_signal_fraction", c.no_signal / npx},
+                  {"saturated_fraction", c.saturated / npx},
+                  {"specular_negative_fraction", c.specular_negative / npx}};
+  json reasons = json::array();
+  if (have_motion) {
+    metrics["motion"] = {{"axes", motion_axes}, {"score", motion}};
+    if (motion > opt.motion_retake_threshold) {
+      char buf[160];
+      std::snprintf(buf, sizeof buf, "motion score %.4f above threshold %.4f (subject moved during the burst)",
+                    motion, opt.motion_retake_threshold);
+      reasons.push_back(buf);
+    }
+  } else {
+    metrics["motion"] = {{"axes", motion_axes}, {"score", nullptr},
+                         {"note", "no complement pair with a full-on shot: motion not measurable"}};
+  }
+  if (c.valid == 0) reasons.push_back("no valid pixel");
+  metrics["retake_advised"] = !reasons.empty();
+  metrics["reasons"] = reasons;
+
+  maps.info = {{"methods", plan.methods},
+               {"skipped", plan.skipped},
+               {"unused_shots", plan.unused},
+               {"parameters",
+                {{"noise_k", opt.noise_k},
+                 {"smooth_sigma_px", opt.smooth_sigma_px},
+                 {"min_signal", opt.min_signal},
+                 {"min_signal_dn", p.min_signal},
+                 {"electrons_per_dn", opt.electrons_per_dn},
+                 {"read_noise_dn", rn},
+                 {"read_noise_source", noise_source},
+                 {"dark", dark ? json(shots[static_cast<std::size_t>(plan.dark)].file) : json(nullptr)},
+                 {"black_level", cam.black_level},
+                 {"ambient_dn", ambient},
+                 {"ambient_source", ambient_source},
+                 {"ambient_samples", ambient_samples},
+                 {"albedo_scale", "DN above dark / (2^bit_depth - 1); diffuse x2 (cross = D/2)"},
+                 {"motion_retake_threshold", opt.motion_retake_threshold},
+                 {"threads", threads}}},
+               {"metrics", metrics},
+               {"timing", {{"per_pixel_ms", t1 - t0}, {"motion_ms", t2 - t1}}}};
+  return {};
+}
+
+}  // namespace polarig::reconstruction

@@ -1,0 +1,550 @@
+// reconstructTake: take.json and frames in, recon/<camera>/ out, all or nothing.
+#include <stdio.h>  // renameat2
+#include <fcntl.h>
+#include <stdlib.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <fstream>
+#include <functional>
+#include <optional>
+#include <map>
+#include <thread>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "polarig/common/files.h"
+#include "polarig/reconstruction/reconstruct.h"
+
+namespace polarig::reconstruction {
+namespace {
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+double nowMs() {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+// OpenCV 4.6 reads and writes EXR only when this is set; it is read once, on
+// first use, so set it before any EXR call unless the user chose otherwise.
+void enableOpenExr() {
+  static const bool once = [] {
+    setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 0);
+    return true;
+  }();
+  (void)once;
+}
+
+Error badManifest(const std::string& msg) { return paramError("take.json", "bad_manifest", "take.json: " + msg); }
+
+std::string shotLabel(int index, const std::string& pattern, const std::string& pol) {
+  return "shot " + std::to_string(index) + " (" + pattern + "/" + pol + ")";
+}
+
+struct FrameRef {
+  int index = 0;
+  Pattern pattern;
+  Polarization polarization = Polarization::Cross;
+  std::string file;  // relative to the take directory
+};
+
+struct TakeInputs {
+  json manifest;
+  std::vector<Vec3> leds;
+  std::vector<CameraInfo> cameras;
+  std::map<std::string, std::vector<FrameRef>> frames;  // per camera, in the order taken
+};
+
+Result<double> num(const json& j, const char* key, const std::string& where) {
+  if (!j.is_object() || !j.contains(key) || !j.at(key).is_number())
+    return badManifest(where + "." + key + " is missing or not a number");
+  return j.at(key).get<double>();
+}
+
+Result<CameraInfo> parseCamera(const json& c, std::size_t i) {
+  const std::string where = "cameras[" + std::to_string(i) + "]";
+  CameraInfo cam;
+  if (!c.is_object() || !c.contains("id") || !c.at("id").is_string()) return badManifest(where + ".id is missing");
+  cam.id = c.at("id").get<std::string>();
+  if (!isValidName(cam.id)) return badManifest(where + ".id \"" + cam.id + "\" is not a valid name");
+  auto w = num(c, "width", where), h = num(c, "height", where);
+  if (!w) return std::move(w).error();
+  if (!h) return std::move(h).error();
+  cam.width = static_cast<int>(w.value());
+  cam.height = static_cast<int>(h.value());
+  if (cam.width <= 0 || cam.height <= 0) return badManifest(where + ": width and height must be positive");
+  cam.bit_depth = c.value("bit_depth", 16);
+  if (cam.bit_depth < 1 || cam.bit_depth > 16) return badManifest(where + ".bit_depth must be 1..16");
+  cam.black_level = c.value("black_level", 0.0);
+  if (!c.contains("intrinsics")) return badManifest(where + ".intrinsics is missing");
+  const json& in = c.at("intrinsics");
+  const std::string iw = where + ".intrinsics";
+  for (auto [key, out] : {std::pair{"fx", &cam.fx}, {"fy", &cam.fy}, {"cx", &cam.cx}, {"cy", &cam.cy}}) {
+    auto v = num(in, key, iw);
+    if (!v) return std::move(v).error();
+    *out = v.value();
+  }
+  if (cam.fx <= 0 || cam.fy <= 0) return badManifest(iw + ": fx and fy must be positive");
+  const json& r = c.value("rotation", json());
+  const json& t = c.value("translation", json());
+  if (!r.is_array() || r.size() != 9) return badManifest(where + ".rotation must hold 9 numbers");
+  if (!t.is_array() || t.size() != 3) return badManifest(where + ".translation must hold 3 numbers");
+  for (std::size_t k = 0; k < 9; ++k) {
+    if (!r[k].is_number()) return badManifest(where + ".rotation must hold 9 numbers");
+    cam.rotation[k] = r[k].get<double>();
+  }
+  for (std::size_t k = 0; k < 3; ++k) {
+    if (!t[k].is_number()) return badManifest(where + ".translation must hold 3 numbers");
+    cam.translation[k] = t[k].get<double>();
+  }
+  return cam;
+}
+
+Result<TakeInputs> readTake(const fs::path& dir, const ReconOptions& opt) {
+  TakeInputs in;
+  const fs::path mpath = dir / "take.json";
+  std::error_code ec;
+  if (!fs::exists(mpath, ec))
+    return makeError(ErrorCode::NotFound, "not_found", mpath.string() + ": no such file (not a take directory)");
+  auto text = readFile(mpath);
+  if (!text) return std::move(text).error();
+  in.manifest = json::parse(text.value(), nullptr, false);
+  if (in.manifest.is_discarded() || !in.manifest.is_object()) return badManifest("not a JSON object");
+  const json& m = in.manifest;
+
+  const json leds = m.value("leds", json::array());
+  if (!leds.is_array()) return badManifest("leds must be an array");
+  for (std::size_t i = 0; i < leds.size(); ++i) {
+    const json& l = leds[i];
+    if (!l.is_array() || l.size() != 3 || !l[0].is_number() || !l[1].is_number() || !l[2].is_number())
+      return badManifest("leds[" + std::to_string(i) + "] must be [x, y, z]");
+    in.leds.push_back({l[0].get<double>(), l[1].get<double>(), l[2].get<double>()});
+  }
+  const int led_count = static_cast<int>(in.leds.size());
+
+  const json cams = m.value("cameras", json::array());
+  if (!cams.is_array() || cams.empty()) return badManifest("cameras is missing or empty");
+  for (std::size_t i = 0; i < cams.size(); ++i) {
+    auto c = parseCamera(cams[i], i);
+    if (!c) return std::move(c).error();
+    if (!opt.camera || *opt.camera == c.value().id) in.cameras.push_back(std::move(c.value()));
+  }
+  if (in.cameras.empty())
+    return makeError(ErrorCode::NotFound, "unknown_camera", "camera " + *opt.camera + " is not in take.json");
+
+  // The shots taken, superseded re-shoots skipped; patterns must parse.
+  const json shots = m.value("shots", json::array());
+  if (!shots.is_array()) return badManifest("shots must be an array");
+  struct Taken {
+    int index;
+    Pattern pattern;
+    Polarization pol;
+    json frames;
+  };
+  std::vector<Taken> taken;
+  for (std::size_t i = 0; i < shots.size(); ++i) {
+    const json& s = shots[i];
+    const std::string where = "take.json shots[" + std::to_string(i) + "]";
+    if (!s.is_object()) return paramError("shots", "bad_manifest", where + " is not an object");
+    if (s.value("superseded", false)) continue;
+    const std::string pname = s.value("pattern", std::string());
+    auto pat = parsePattern(pname, led_count);
+    if (!pat) return paramError("shots", "unknown_pattern", "unknown pattern '" + pname + "' in " + where);
+    const std::string polname = s.value("polarization", std::string());
+    auto pol = parsePolarization(polname);
+    if (!pol) return paramError("shots", "unknown_polarization", "unknown polarization '" + polname + "' in " + where);
+    if (!s.contains("index") || !s.at("index").is_number_integer())
+      return paramError("shots", "bad_manifest", where + ".index is missing");
+    taken.push_back({s.at("index").get<int>(), pat.value(), *pol, s.value("frames", json::array())});
+  }
+
+  // What should be there: the protocol's shots when take.json names them.
+  std::vector<std::pair<int, std::pair<std::string, std::string>>> expected;
+  const json proto = m.value("protocol", json::object());
+  if (proto.is_object() && proto.contains("shots") && proto.at("shots").is_array()) {
+    const json& ps = proto.at("shots");
+    for (std::size_t i = 0; i < ps.size(); ++i) {
+      const std::string pname = ps[i].value("pattern", std::string());
+      const std::string polname = ps[i].value("polarization", std::string());
+      if (!parsePattern(pname, led_count))
+        return paramError("protocol", "unknown_pattern",
+                          "unknown pattern '" + pname + "' in take.json protocol.shots[" + std::to_string(i) + "]");
+      expected.push_back({static_cast<int>(i), {pname, polname}});
+    }
+  } else {
+    for (const Taken& t : taken) expected.push_back({t.index, {t.pattern.name(), toString(t.pol)}});
+  }
+  if (expected.empty()) return badManifest("no shots");
+
+  for (const CameraInfo& cam : in.cameras) {
+    std::vector<FrameRef>& refs = in.frames[cam.id];
+    for (const auto& [index, names] : expected) {
+      const Taken* found = nullptr;
+      for (const Taken& t : taken)
+        if (t.index == index) found = &t;  // the last non-superseded entry wins
+      const std::string label = shotLabel(index, names.first, names.second);
+      if (!found) return paramError("shots", "missing_shot", label + " is missing from take.json");
+      std::string file;
+      for (const json& f : found->frames)
+        if (f.is_object() && f.value("camera", std::string()) == cam.id) file = f.value("file", std::string());
+      if (file.empty()) return paramError("shots", "missing_shot", label + " is missing for camera " + cam.id);
+      refs.push_back({index, found->pattern, found->pol, file});
+    }
+    // In the order taken (the manifest's order), as the contact sheet shows them.
+    std::vector<FrameRef> ordered;
+    for (const Taken& t : taken)
+      for (const FrameRef& r : refs)
+        if (r.index == t.index && std::none_of(ordered.begin(), ordered.end(), [&](const FrameRef& o) {
+              return o.index == r.index;
+            }))
+          ordered.push_back(r);
+    refs = std::move(ordered);
+    for (const FrameRef& r : refs)
+      if (!fs::exists(dir / r.file, ec))
+        return makeError(ErrorCode::NotFound, "missing_frame", r.file + ": no such file");
+  }
+  return in;
+}
+
+Result<cv::Mat> loadFrame(const fs::path& dir, const std::string& file) {
+  cv::Mat m;
+  try {
+    m = cv::imread((dir / file).string(), cv::IMREAD_UNCHANGED);
+  } catch (const cv::Exception& e) {
+    return makeError(ErrorCode::Storage, "bad_image", file + ": cannot read image: " + e.what());
+  }
+  if (m.empty()) return makeError(ErrorCode::Storage, "bad_image", file + ": cannot read image (corrupt or not an image)");
+  if (m.channels() != 1)
+    return makeError(ErrorCode::Storage, "bad_image", file + ": " + std::to_string(m.channels()) +
+                                                          " channels, a mono frame is expected");
+  if (m.depth() == CV_8U) m.convertTo(m, CV_16U);
+  if (m.depth() != CV_16U) return makeError(ErrorCode::Storage, "bad_image", file + ": not an 8- or 16-bit image");
+  return m;
+}
+
+Status writeImage(const fs::path& path, const cv::Mat& m, const std::vector<int>& flags = {}) {
+  std::vector<uchar> buf;
+  try {
+    if (!cv::imencode(path.extension().string(), m, buf, flags))
+      return makeError(ErrorCode::Storage, "encode_failed", path.filename().string() + ": cannot encode");
+  } catch (const cv::Exception& e) {
+    return makeError(ErrorCode::Storage, "encode_failed", path.filename().string() + ": cannot encode: " + e.what());
+  }
+  return writeFileAtomic(path, std::string_view(reinterpret_cast<const char*>(buf.data()), buf.size()), true);
+}
+
+cv::Mat downscale(const cv::Mat& m, int max_width) {
+  if (m.cols <= max_width) return m;
+  cv::Mat out;
+  const double s = static_cast<double>(max_width) / m.cols;
+  cv::resize(m, out, cv::Size(max_width, std::max(1, static_cast<int>(std::lround(m.rows * s)))), 0, 0,
+             cv::INTER_AREA);
+  return out;
+}
+
+cv::Mat normalPreview(const cv::Mat& n, const cv::Mat& mask, int max_width) {
+  cv::Mat p;
+  n.convertTo(p, CV_8UC3, 127.5, 127.5);  // (n + 1) / 2; channels z, y, x = B, G, R
+  p.setTo(cv::Scalar::all(0), mask == 0);
+  return downscale(p, max_width);
+}
+
+// Linear, scaled so the 99th percentile of valid pixels is white.
+cv::Mat albedoPreview(const cv::Mat& a, const cv::Mat& mask, int max_width) {
+  std::vector<float> v;
+  for (int y = 0; y < a.rows; y += 4) {
+    const float* r = a.ptr<float>(y);
+    const std::uint8_t* mr = mask.ptr<std::uint8_t>(y);
+    for (int x = 0; x < a.cols; x += 4)
+      if (mr[x]) v.push_back(r[x]);
+  }
+  double top = 1;
+  if (!v.empty()) {
+    auto it = v.begin() + static_cast<std::ptrdiff_t>(v.size() * 99 / 100);
+    std::nth_element(v.begin(), it, v.end());
+    top = std::max(1e-6, static_cast<double>(*it));
+  }
+  cv::Mat p;
+  a.convertTo(p, CV_8UC1, 255.0 / top);
+  return downscale(p, max_width);
+}
+
+// The take's shots in the order taken, 8 to a row, each labelled.
+cv::Mat contactSheet(const std::vector<ShotFrame>& shots, const CameraInfo& cam) {
+  const int tw = 192;
+  const int th = std::max(1, static_cast<int>(std::lround(static_cast<double>(cam.height) * tw / cam.width)));
+  const int label = 18, cols = 8;
+  const int rows = static_cast<int>((shots.size() + cols - 1) / cols);
+  const double gain = 255.0 / std::max(1.0, ((1 << cam.bit_depth) - 1 - cam.black_level) * 0.8);
+  cv::Mat sheet(rows * (th + label), cols * tw, CV_8UC1, cv::Scalar(32));
+  for (std::size_t i = 0; i < shots.size(); ++i) {
+    cv::Mat small, f;
+    cv::resize(shots[i].image, small, cv::Size(tw, th), 0, 0, cv::INTER_AREA);
+    small.convertTo(f, CV_8UC1, gain, -gain * cam.black_level);
+    const int cx = static_cast<int>(i % cols) * tw, cy = static_cast<int>(i / cols) * (th + label);
+    f.copyTo(sheet(cv::Rect(cx, cy, tw, th)));
+    char text[64];
+    std::snprintf(text, sizeof text, "%02d %s %s", shots[i].index, shots[i].pattern.name().c_str(),
+                  toString(shots[i].polarization).c_str());
+    cv::putText(sheet, text, cv::Point(cx + 4, cy + th + 13), cv::FONT_HERSHEY_SIMPLEX, 0.4, cv::Scalar(230), 1,
+                cv::LINE_AA);
+  }
+  return sheet;
+}
+
+// mkdtemp under recon/: recon/.cam0.tmp-XXXXXX.
+Result<fs::path> makeTempDir(const fs::path& recon, const std::string& camera) {
+  std::string tmpl = (recon / ("." + camera + ".tmp-XXXXXX")).string();
+  if (!::mkdtemp(tmpl.data()))
+    return makeError(ErrorCode::Storage, "io_error", "cannot create " + tmpl + ": " + std::strerror(errno));
+  // mkdtemp makes it 0700; the outputs are as readable as the take.
+  std::error_code ec;
+  fs::permissions(tmpl, fs::perms::owner_all | fs::perms::group_read | fs::perms::group_exec |
+                            fs::perms::others_read | fs::perms::others_exec, ec);
+  return fs::path(tmpl);
+}
+
+Result<int> exrCompression(const std::string& name) {
+  static const std::pair<const char*, int> kTable[] = {{"none", cv::IMWRITE_EXR_COMPRESSION_NO},
+                                                       {"rle", cv::IMWRITE_EXR_COMPRESSION_RLE},
+                                                       {"zips", cv::IMWRITE_EXR_COMPRESSION_ZIPS},
+                                                       {"zip", cv::IMWRITE_EXR_COMPRESSION_ZIP},
+                                                       {"piz", cv::IMWRITE_EXR_COMPRESSION_PIZ}};
+  for (const auto& [n, v] : kTable)
+    if (name == n) return v;
+  return paramError("exr_compression", "bad_value",
+                    "exr_compression \"" + name + "\" is not one of none, rle, zips, zip, piz");
+}
+
+// Writes one camera's maps into `dir` (a fresh temporary directory). The
+// files are independent: encoded on `threads` threads (EXR encoding of a
+// 12 MP float map takes about a second).
+Result<json> writeCamera(const fs::path& dir, const CameraMaps& maps, const std::vector<ShotFrame>& shots,
+                         const CameraInfo& cam, const ReconOptions& opt, json info) {
+  enableOpenExr();
+  auto comp = exrCompression(opt.exr_compression);
+  if (!comp) return std::move(comp).error();
+  const std::vector<int> exr{cv::IMWRITE_EXR_TYPE, cv::IMWRITE_EXR_TYPE_FLOAT, cv::IMWRITE_EXR_COMPRESSION,
+                             comp.value()};
+  struct Job {
+    std::string key, name;
+    std::function<cv::Mat()> image;
+    std::vector<int> flags;
+  };
+  std::vector<Job> jobs;
+  const std::pair<const char*, const cv::Mat*> exrs[] = {{"normal_diffuse", &maps.normal_diffuse},
+                                                         {"normal_specular", &maps.normal_specular},
+                                                         {"albedo_diffuse", &maps.albedo_diffuse},
+                                                         {"albedo_specular", &maps.albedo_specular}};
+  for (const auto& [key, mat] : exrs) {
+    if (mat->empty()) continue;
+    const cv::Mat* m = mat;
+    jobs.push_back({key, std::string(key) + ".exr", [m] { return *m; }, exr});
+  }
+  jobs.push_back({"mask", "mask.png", [&] { return maps.mask; }, {}});
+  if (opt.previews) {
+    const int mw = std::max(16, opt.preview_max_width);
+    for (const auto& [key, mat] : exrs) {
+      if (mat->empty()) continue;
+      const cv::Mat* m = mat;
+      jobs.push_back({std::string(key) + "_preview", std::string(key) + ".png", [m, &maps, mw] {
+                        return m->channels() == 3 ? normalPreview(*m, maps.mask, mw) : albedoPreview(*m, maps.mask, mw);
+                      }, {}});
+    }
+    jobs.push_back({"contact_sheet", "contact_sheet.png", [&] { return contactSheet(shots, cam); }, {}});
+  }
+  std::vector<std::optional<Error>> errors(jobs.size());
+  std::atomic<std::size_t> next{0};
+  auto work = [&] {
+    for (std::size_t i; (i = next.fetch_add(1)) < jobs.size();) {
+      try {
+        Status st = writeImage(dir / jobs[i].name, jobs[i].image(), jobs[i].flags);
+        if (!st) errors[i] = std::move(st).error();
+      } catch (const cv::Exception& e) {
+        errors[i] = makeError(ErrorCode::Internal, "encode_failed", jobs[i].name + ": " + e.what());
+      }
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int t = 1; t < std::max(1, opt.threads); ++t) pool.emplace_back(work);
+  work();
+  for (auto& t : pool) t.join();
+  for (auto& e : errors)
+    if (e) return std::move(*e);
+  json files = json::object();
+  for (const Job& j : jobs) files[j.key] = j.name;
+  files["recon"] = "recon.json";
+  info["outputs"] = files;
+  info["parameters"]["exr_compression"] = opt.exr_compression;
+  if (Status st = writeFileAtomic(dir / "recon.json", info.dump(2) + "\n", true); !st) return std::move(st).error();
+  if (Status st = syncDirectory(dir); !st) return std::move(st).error();
+  return files;
+}
+
+// Puts `tmp` in place of `target`: an existing target is exchanged
+// atomically (renameat2 RENAME_EXCHANGE) and the old one removed after.
+Status commitDir(const fs::path& tmp, const fs::path& target) {
+  std::error_code ec;
+  if (fs::exists(target, ec)) {
+    if (::renameat2(AT_FDCWD, tmp.c_str(), AT_FDCWD, target.c_str(), RENAME_EXCHANGE) == 0) {
+      fs::remove_all(tmp, ec);  // now holds the old outputs
+      return {};
+    }
+    // No RENAME_EXCHANGE on this file system: move the old one aside first.
+    const fs::path aside = tmp.string() + ".old";
+    if (::rename(target.c_str(), aside.c_str()) != 0)
+      return makeError(ErrorCode::Storage, "io_error", "cannot move aside " + target.string() + ": " + std::strerror(errno));
+    if (::rename(tmp.c_str(), target.c_str()) != 0) {
+      const int err = errno;
+      ::rename(aside.c_str(), target.c_str());
+      return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(err));
+    }
+    fs::remove_all(aside, ec);
+    return {};
+  }
+  if (::rename(tmp.c_str(), target.c_str()) != 0)
+    return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(errno));
+  return {};
+}
+
+// Removes the temporary directories unless released (error paths).
+class TempDirs {
+ public:
+  ~TempDirs() {
+    std::error_code ec;
+    for (const auto& d : dirs_) fs::remove_all(d, ec);
+    if (created_recon_ && fs::is_empty(recon_, ec)) fs::remove(recon_, ec);
+  }
+  void add(const fs::path& d) { dirs_.push_back(d); }
+  void release() {
+    dirs_.clear();
+    created_recon_ = false;
+  }
+  void reconCreated(const fs::path& r) {
+    recon_ = r;
+    created_recon_ = true;
+  }
+
+ private:
+  std::vector<fs::path> dirs_;
+  fs::path recon_;
+  bool created_recon_ = false;
+};
+
+}  // namespace
+
+Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOptions& opt) {
+  const double t0 = nowMs();
+  std::error_code ec;
+  const fs::path take_dir = fs::absolute(take_dir_in, ec);
+  auto inputs = readTake(take_dir, opt);
+  if (!inputs) return std::move(inputs).error();
+  TakeInputs& in = inputs.value();
+
+  const fs::path recon = take_dir / "recon";
+  TempDirs temps;
+  if (!fs::exists(recon, ec)) {
+    if (Status st = makeDirectories(recon); !st) return std::move(st).error();
+    temps.reconCreated(recon);
+  }
+  struct Staged {
+    std::string camera;
+    fs::path tmp;
+    json files;
+  };
+  std::vector<Staged> staged;
+  ReconOutcome outcome;
+  outcome.metrics = {{"cameras", json::object()}, {"retake_advised", false}, {"reasons", json::array()},
+                     {"motion_score", nullptr}};
+  const int threads = std::max(1, opt.threads);
+  if (auto comp = exrCompression(opt.exr_compression); !comp) return std::move(comp).error();
+  CameraMaps maps_buf;
+
+  for (const CameraInfo& cam : in.cameras) {
+    const double c0 = nowMs();
+    const auto& refs = in.frames.at(cam.id);
+    std::vector<ShotFrame> shots(refs.size());
+    std::vector<std::optional<Error>> errors(refs.size());
+    std::atomic<std::size_t> next{0};
+    auto work = [&] {
+      for (std::size_t i; (i = next.fetch_add(1)) < refs.size();) {
+        auto m = loadFrame(take_dir, refs[i].file);
+        if (!m) {
+          errors[i] = std::move(m).error();
+          continue;
+        }
+        shots[i] = {refs[i].index, refs[i].pattern, refs[i].polarization, std::move(m.value()), refs[i].file};
+      }
+    };
+    std::vector<std::thread> pool;
+    for (int t = 1; t < threads; ++t) pool.emplace_back(work);
+    work();
+    for (auto& t : pool) t.join();
+    for (auto& e : errors)
+      if (e) return std::move(*e);
+    const double c1 = nowMs();
+
+    // One CameraMaps for every camera: same-sized cameras reuse its buffers.
+    if (Status st = reconstructCameraInto(cam, shots, in.leds, opt, maps_buf); !st) return std::move(st).error();
+    const CameraMaps* maps = &maps_buf;
+    const double c2 = nowMs();
+
+    auto tmp = makeTempDir(recon, cam.id);
+    if (!tmp) return std::move(tmp).error();
+    temps.add(tmp.value());
+    json info = maps->info;
+    json inputs_json = json::array();
+    for (const ShotFrame& s : shots)
+      inputs_json.push_back({{"index", s.index}, {"pattern", s.pattern.name()},
+                             {"polarization", toString(s.polarization)}, {"file", s.file}});
+    json header = {{"format", "polarig.recon/1"},
+                   {"take_id", in.manifest.value("take_id", "")},
+                   {"take_dir", take_dir.string()},
+                   {"camera", cam.id},
+                   {"width", cam.width},
+                   {"height", cam.height},
+                   {"protocol", in.manifest.value("protocol", json::object()).value("name", "")},
+                   {"inputs", inputs_json}};
+    header.update(info);
+    info = std::move(header);
+    info["timing"]["load_ms"] = c1 - c0;
+    const double w0 = nowMs();
+    auto files = writeCamera(tmp.value(), *maps, shots, cam, opt, info);
+    if (!files) return std::move(files).error();
+    staged.push_back({cam.id, tmp.value(), files.value()});
+
+    const json m = maps->info["metrics"];
+    outcome.metrics["cameras"][cam.id] = m;
+    outcome.metrics["cameras"][cam.id]["timing_ms"] = {{"load", c1 - c0}, {"compute", c2 - c1}, {"write", nowMs() - w0}};
+    if (m.value("retake_advised", false)) {
+      outcome.metrics["retake_advised"] = true;
+      for (const auto& r : m.at("reasons")) outcome.metrics["reasons"].push_back(cam.id + ": " + r.get<std::string>());
+    }
+    if (m.contains("motion") && m["motion"]["score"].is_number()) {
+      const double s = m["motion"]["score"].get<double>();
+      if (outcome.metrics["motion_score"].is_null() || s > outcome.metrics["motion_score"].get<double>())
+        outcome.metrics["motion_score"] = s;
+    }
+  }
+
+  // Every camera succeeded: rename them into place.
+  for (const Staged& s : staged) {
+    const fs::path target = recon / s.camera;
+    if (Status st = commitDir(s.tmp, target); !st) return std::move(st).error();
+    json out = {{"dir", target.string()}};
+    for (const auto& [key, name] : s.files.items()) out[key] = (target / name.get<std::string>()).string();
+    outcome.outputs[s.camera] = out;
+  }
+  temps.release();
+  if (Status st = syncDirectory(recon); !st) return std::move(st).error();
+  outcome.seconds = (nowMs() - t0) / 1000.0;
+  return outcome;
+}
+
+}  // namespace polarig::reconstruction

@@ -1,0 +1,15 @@
+polarig_add_test(reconstruction_tests
+  SOURCES analytic_test.cpp take_test.cpp
+  LIBS polarig_reconstruction opencv_core opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json)
+target_compile_definitions(reconstruction_tests PRIVATE POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>")
+add_dependencies(reconstruction_tests polarig)
+
+# End to end against the simulator through the real daemon (label sim,
+# RUN_SERIAL like tests/sim: it starts its own polarigd).
+add_executable(reconstruction_sim_tests sim_accuracy_test.cpp)
+target_link_libraries(reconstruction_sim_tests PRIVATE polarig_reconstruction polarig_client opencv_core
+  opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main polarig_warnings)
+target_compile_definitions(reconstruction_sim_tests PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>")
+add_dependencies(reconstruction_sim_tests polarigd)
+gtest_discover_tests(reconstruction_sim_tests DISCOVERY_TIMEOUT 60
+  PROPERTIES LABELS "sim" TIMEOUT 300 RUN_SERIAL TRUE)
