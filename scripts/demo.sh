@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job: installs what is needed, builds, starts polarigd on the embedded
 # simulated rig and captures one expression through the socket, so you watch
-# the shots being taken and find the take on disk.
+# the shots being taken and find the take on disk, then reconstructs its maps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/install-deps.sh
@@ -39,5 +39,10 @@ TAKE_DIR=$("$BIN/polarig" --json session get | python3 -c 'import json,sys; prin
 echo
 echo "== the take on disk: $TAKE_DIR"
 ls "$TAKE_DIR" "$TAKE_DIR/frames/"*
+echo
+echo "== reconstruction (offline, from the take on disk)"
+"$BIN/polarig" reconstruct "$TAKE_DIR"
+echo "normal and albedo maps: $TAKE_DIR/recon/cam0/ and $TAKE_DIR/recon/cam1/"
+ls "$TAKE_DIR/recon/cam0"
 echo
 echo "daemon log: $RUN/polarigd.log"
