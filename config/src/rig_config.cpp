@@ -362,6 +362,8 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
   if (top.has("reconstruction")) {
     Fields r(top.raw("reconstruction"), source, "reconstruction");
     rig.motion_retake_threshold = r.num("motion_retake_threshold", 0.02, 0.0, 10.0);
+    rig.reconstruct_after_take = r.boolean("after_take", true);
+    rig.reconstruction_queue = static_cast<std::size_t>(r.integer("queue", 4, 1, 1000));
     r.noOthers();
   }
   top.noOthers();

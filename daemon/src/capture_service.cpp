@@ -214,6 +214,10 @@ json CaptureService::statusLocked() const {
   counters["events_dropped"] = events_dropped_ ? events_dropped_() : 0;
   counters["frames_queued"] = writer_.queued();
   counters["frame_write_errors"] = writer_.writeErrors();
+  if (recon_) {
+    const json recon = recon_->counters();  // a range-for would not keep a temporary alive
+    for (const auto& [k, v] : recon.items()) counters[k] = v;
+  }
   json queue = {{"items", queue_.size()}, {"running", queue_running_}};
   if (holding_) queue["holding"] = holding_->toJson();
   json status = {{"state", toString(state_)}, {"session", session}, {"take", take},
@@ -684,6 +688,7 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
   const std::string type = "take." + std::string(st == sequencer::TakeStatus::Complete ? "completed" : status);
   publish_(type, result);
   for (auto& a : answers) a(result);
+  if (recon_ && st == sequencer::TakeStatus::Complete) recon_->submit(run->take_id, run->path);
   std::lock_guard<std::mutex> g(mutex_);
   if (resume_when_ended_ && paused_ && !shutting_down_) {
     resume_when_ended_ = false;

@@ -20,6 +20,7 @@
 #include "polarig/drivers/registry.h"
 #include "polarig/sequencer/sequencer.h"
 #include "polarig/storage/session_store.h"
+#include "reconstruction_worker.h"
 #include "worker.h"
 
 namespace polarig::daemon {
@@ -71,6 +72,8 @@ class CaptureService {
 
   Result<json> simFault(const json& params);
 
+  // Where complete takes go to be reconstructed (none: not reconstructed).
+  void setReconstruction(ReconstructionWorker* worker) { recon_ = worker; }
   // Called from the server when events are dropped, for the counters.
   void setEventsDroppedSource(std::function<std::uint64_t()> f);
   // Device state changes (from the device kit's listeners).
@@ -141,6 +144,7 @@ class CaptureService {
   std::string lock_owner_;
   std::map<std::string, std::uint64_t> counters_;
   std::function<std::uint64_t()> events_dropped_;
+  ReconstructionWorker* recon_ = nullptr;
 };
 
 }  // namespace polarig::daemon

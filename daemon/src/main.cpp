@@ -5,6 +5,7 @@
 #include <csignal>
 #include <cstdio>
 #include <iostream>
+#include <memory>
 
 #include <CLI/CLI.hpp>
 #include <spdlog/sinks/stdout_color_sinks.h>
@@ -97,6 +98,13 @@ int main(int argc, char** argv) {
                                    server.publish(type, std::move(fields));
                                  });
   service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
+  std::unique_ptr<daemon::ReconstructionWorker> recon;
+  if (cfg.reconstruct_after_take) {
+    recon = std::make_unique<daemon::ReconstructionWorker>(
+        cfg.reconstruction_queue, cfg.motion_retake_threshold,
+        [&server](const std::string& type, nlohmann::json fields) { server.publish(type, std::move(fields)); });
+    service.setReconstruction(recon.get());
+  }
   for (drivers::Device* d : rig.value()->all())
     d->setStateListener([&service](const std::string& id, drivers::DeviceState s, const std::string& why) {
       service.onDeviceState(id, s, why);
@@ -111,6 +119,7 @@ int main(int argc, char** argv) {
   sigwait(&stop_signals, &sig);
   spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", sig == SIGTERM ? "SIGTERM" : "SIGINT");
   service.shutdown(clock.now() + 10 * kSecond);
+  if (recon) recon->stop();
   server.stop();
   seq.shutdown();
   rig.value()->closeAll();

@@ -114,6 +114,27 @@ TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
   EXPECT_EQ(status.at("counters").at("frames_dropped"), 0);
 }
 
+TEST_F(CaptureTest, EveryCompleteTakeIsReconstructedInTheBackground) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"reconstruction."}}});
+  openSession(c);
+  const std::string id = c.ok("capture.start", {{"expression", "neutral"}}).at("take_id");
+  const json r = waitTake(c, id);
+  ASSERT_EQ(r.at("status"), "complete");
+  const json e = c.waitEvent("reconstruction.completed", 120000);
+  ASSERT_FALSE(e.is_null());
+  EXPECT_EQ(e.at("take_id"), id);
+  for (const char* cam : {"cam0", "cam1"}) {
+    const fs::path dir = fs::path(r.at("path").get<std::string>()) / "recon" / cam;
+    for (const char* f : {"normal_diffuse.exr", "normal_specular.exr", "albedo_diffuse.exr",
+                          "albedo_specular.exr", "mask.png", "recon.json"})
+      EXPECT_TRUE(fs::exists(dir / f)) << dir / f;
+  }
+  EXPECT_TRUE(e.at("metrics").contains("retake_advised"));
+  const json st = c.ok("rig.status");
+  EXPECT_EQ(st.at("counters").at("reconstructions_completed"), 1);
+}
+
 TEST_F(CaptureTest, RetakeMakesANewTakeOfTheSameExpression) {
   Conn c(daemon_->socket());
   openSession(c);

@@ -54,6 +54,8 @@ struct RigConfig {
   std::string default_protocol = "polarized-gradient-15";
   nlohmann::json sim = nlohmann::json::object();  // shared sim-world options
   double motion_retake_threshold = 0.02;          // used by reconstruction QC
+  bool reconstruct_after_take = true;             // the daemon reconstructs each complete take
+  std::size_t reconstruction_queue = 4;           // takes waiting for reconstruction, at most
 };
 
 // The embedded simulated rig (config/rig.sim.json, compiled in).

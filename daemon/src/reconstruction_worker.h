@@ -1,0 +1,54 @@
+// Reconstructs complete takes in the background. One thread at SCHED_IDLE (it
+// and the library's own threads, which inherit the policy, get only the CPU
+// that capture leaves unused, so reconstruction never slows a take), fed by a
+// bounded queue: when it falls behind, capture goes on, waiting takes are
+// reconstructed in order, and a take that finds the queue full is skipped,
+// counted and reported (`polarig reconstruct` can do it later).
+// Thread-safety: thread-safe.
+#pragma once
+
+#include <condition_variable>
+#include <deque>
+#include <filesystem>
+#include <functional>
+#include <mutex>
+#include <string>
+#include <thread>
+
+#include <nlohmann/json.hpp>
+
+namespace polarig::daemon {
+
+class ReconstructionWorker {
+ public:
+  using Publish = std::function<void(const std::string&, nlohmann::json)>;
+  ReconstructionWorker(std::size_t queue_bound, double motion_retake_threshold, Publish publish);
+  ~ReconstructionWorker();
+
+  void submit(const std::string& take_id, const std::filesystem::path& take_dir);
+  // Lets the take in progress finish (the library cannot be cut short);
+  // takes still waiting are left for `polarig reconstruct`, counted as skipped.
+  void stop();
+  // reconstructions_{waiting, completed, failed, skipped}
+  nlohmann::json counters() const;
+
+ private:
+  struct Job {
+    std::string take_id;
+    std::filesystem::path dir;
+  };
+  void run();
+
+  const std::size_t bound_;
+  const double motion_threshold_;
+  Publish publish_;
+  mutable std::mutex mutex_;
+  std::condition_variable cv_;
+  std::deque<Job> jobs_;
+  bool stopping_ = false;
+  bool busy_ = false;
+  std::uint64_t completed_ = 0, failed_ = 0, skipped_ = 0;
+  std::thread thread_;
+};
+
+}  // namespace polarig::daemon
