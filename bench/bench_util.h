@@ -7,7 +7,13 @@
 #include <fstream>
 #include <string>
 #include <thread>
+#include <cstdio>
+#include <memory>
 #include <vector>
+
+#include "polarig/config/rig_config.h"
+#include "polarig/drivers/registry.h"
+#include "polarig/sim/backends.h"
 
 namespace polarig::bench {
 
@@ -43,6 +49,29 @@ inline double peakRssMiB() {
   rusage u{};
   getrusage(RUSAGE_SELF, &u);
   return static_cast<double>(u.ru_maxrss) / 1024.0;
+}
+
+// The simulated rig built and opened from `devices`, as polarigd does; on
+// failure prints why and returns null.
+struct SimRig {
+  std::shared_ptr<sim::World> world;
+  std::unique_ptr<drivers::Rig> rig;
+};
+inline SimRig openSimRig(const config::RigConfig& cfg, const std::vector<drivers::DeviceConfig>& devices) {
+  drivers::BackendRegistry registry;
+  SimRig out;
+  out.world = sim::registerBackends(registry, SteadyClock::instance(), cfg.leds, cfg.sim);
+  auto rig = drivers::Rig::build(devices, cfg.leds, registry);
+  if (!rig) {
+    std::fprintf(stderr, "rig: %s\n", rig.error().message.c_str());
+    return out;
+  }
+  if (auto st = rig.value()->openAll(); !st) {
+    std::fprintf(stderr, "open: %s\n", st.error().message.c_str());
+    return out;
+  }
+  out.rig = std::move(rig).value();
+  return out;
 }
 
 }  // namespace polarig::bench

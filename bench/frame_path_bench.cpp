@@ -148,24 +148,16 @@ int main(int argc, char** argv) {
     c.params["readout_ms"] = 10;
     devices.push_back(c);
   }
-  drivers::BackendRegistry registry;
-  auto world = sim::registerBackends(registry, SteadyClock::instance(), cfg.leds, cfg.sim);
-  auto rig = drivers::Rig::build(devices, cfg.leds, registry);
-  if (!rig) {
-    std::fprintf(stderr, "rig: %s\n", rig.error().message.c_str());
-    return 1;
-  }
-  if (auto st = rig.value()->openAll(); !st) {
-    std::fprintf(stderr, "open: %s\n", st.error().message.c_str());
-    return 1;
-  }
+  bench::SimRig sim = bench::openSimRig(cfg, devices);
+  if (!sim.rig) return 1;
+  drivers::Rig& rig = *sim.rig;
   const auto bytes = static_cast<std::size_t>(gib * (1ull << 30));
   std::vector<double> raw, path, ratio;
   PathResult last;
   std::uint64_t dropped = 0, errors = 0;
   for (int r = 0; r < rounds; ++r) {
     raw.push_back(rawWriteMBps(dir, bytes));
-    last = framePath(*rig.value(), dir, bytes);
+    last = framePath(rig, dir, bytes);
     path.push_back(last.mbps);
     ratio.push_back(last.mbps / raw.back());
     dropped += last.dropped;
@@ -173,7 +165,7 @@ int main(int argc, char** argv) {
     std::printf("round %d: raw %.0f MB/s, frame path %.0f MB/s (%.3f), %llu frames\n", r + 1, raw.back(),
                 last.mbps, ratio.back(), static_cast<unsigned long long>(last.frames));
   }
-  rig.value()->closeAll();
+  rig.closeAll();
   fs::remove_all(dir);
   const double pool_mib = static_cast<double>(kCameras * kPool) * kWidth * kHeight * 2 / (1 << 20);
   std::printf("frame path benchmark: %d sim cameras, %dx%d 16-bit (%.1f MB a frame), PGM, fdatasync per frame\n",

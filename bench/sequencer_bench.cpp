@@ -85,21 +85,13 @@ int main(int argc, char** argv) {
     if (d.kind == drivers::DeviceKind::Light) d.timing.latency_ns = msToNs(1);
     if (d.kind == drivers::DeviceKind::Polarizer) d.timing.latency_ns = msToNs(20);
   }
-  drivers::BackendRegistry registry;
   Clock& clock = SteadyClock::instance();
-  auto world = sim::registerBackends(registry, clock, cfg.leds, cfg.sim);
-  auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
-  if (!rig) {
-    std::fprintf(stderr, "rig: %s\n", rig.error().message.c_str());
-    return 1;
-  }
-  if (auto st = rig.value()->openAll(); !st) {
-    std::fprintf(stderr, "open: %s\n", st.error().message.c_str());
-    return 1;
-  }
+  bench::SimRig sim = bench::openSimRig(cfg, cfg.devices);
+  if (!sim.rig) return 1;
+  drivers::Rig& rig = *sim.rig;
   fs::create_directories(dir);
   storage::FrameWriter writer({storage::FrameFormat::Pgm, 2, true});
-  sequencer::Sequencer seq(*rig.value(), clock, cfg.sequencer);
+  sequencer::Sequencer seq(rig, clock, cfg.sequencer);
   if (auto st = seq.start(); !st) {
     std::fprintf(stderr, "start: %s\n", st.error().message.c_str());
     return 1;
@@ -126,7 +118,7 @@ int main(int argc, char** argv) {
     actual_ms.push_back(actual / 1e6);
   }
   seq.shutdown();
-  rig.value()->closeAll();
+  rig.closeAll();
   fs::remove_all(dir);
 
   const auto& e = collector.trigger_error_us;

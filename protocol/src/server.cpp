@@ -506,19 +506,27 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
   }
 }
 
+// Appends params.topics (if present) to `out`, "*" read as "" (everything);
+// false when it is not an array of strings.
+bool parseTopics(const json& params, std::vector<std::string>& out) {
+  auto it = params.find("topics");
+  if (it == params.end()) return true;
+  if (!it->is_array() || !std::all_of(it->begin(), it->end(), [](const json& t) { return t.is_string(); }))
+    return false;
+  for (const auto& t : *it) out.push_back(t == "*" ? std::string() : t.get<std::string>());
+  return true;
+}
+
+json topicsError() {
+  return {{"error", rpcError(detail::kInvalidParams, "wrong_type", "\"topics\" must be an array of strings.",
+                             {{"field", "topics"}})}};
+}
+
 // {topics?: [prefix, ...]}: adds prefixes ("" or "*" = everything).
 json Connection::subscribe(const json& params) {
   std::vector<std::string> add;
-  if (auto it = params.find("topics"); it != params.end()) {
-    const bool ok = it->is_array() && std::all_of(it->begin(), it->end(),
-                                                  [](const json& t) { return t.is_string(); });
-    if (!ok)
-      return {{"error", rpcError(detail::kInvalidParams, "wrong_type",
-                                 "\"topics\" must be an array of strings.", {{"field", "topics"}})}};
-    for (const auto& t : *it) add.push_back(t == "*" ? std::string() : t.get<std::string>());
-  } else {
-    add.emplace_back();
-  }
+  if (!parseTopics(params, add)) return topicsError();
+  if (!params.contains("topics")) add.emplace_back();  // everything
   std::lock_guard lock(core_.events_mutex_);
   if (!subscription_) {
     subscription_ = std::make_shared<Subscription>();
@@ -534,14 +542,9 @@ json Connection::subscribe(const json& params) {
 // {topics?: [prefix, ...]}: removes those prefixes, or all of them.
 json Connection::unsubscribe(const json& params) {
   std::optional<std::vector<std::string>> remove;
-  if (auto it = params.find("topics"); it != params.end()) {
-    const bool ok = it->is_array() && std::all_of(it->begin(), it->end(),
-                                                  [](const json& t) { return t.is_string(); });
-    if (!ok)
-      return {{"error", rpcError(detail::kInvalidParams, "wrong_type",
-                                 "\"topics\" must be an array of strings.", {{"field", "topics"}})}};
+  if (params.contains("topics")) {
     remove.emplace();
-    for (const auto& t : *it) remove->push_back(t == "*" ? std::string() : t.get<std::string>());
+    if (!parseTopics(params, *remove)) return topicsError();
   }
   std::lock_guard lock(core_.events_mutex_);
   if (!subscription_) return {{"subscribed", json::array()}};
