@@ -1,5 +1,5 @@
 # The device kit: role interfaces, the framework-owned wrappers, the registry.
-# Hardware back ends (drivers/aravis, drivers/modbus, ...) come with issue 4.
+# Hardware back ends live in drivers/<name>/ (below).
 add_library(polarig_drivers STATIC
   src/buffer_pool.cpp
   src/device.cpp
@@ -8,3 +8,11 @@ add_library(polarig_drivers STATIC
 target_include_directories(polarig_drivers PUBLIC include)
 target_link_libraries(polarig_drivers PUBLIC polarig_common nlohmann_json::nlohmann_json spdlog::spdlog
   PRIVATE polarig_warnings)
+
+# Hardware back ends, one library each (polarig_backend_<name>), each with a
+# register<Name>Backends(BackendRegistry&) entry point the daemon calls.
+foreach(backend aravis v4l2 modbus gpio ftdi)
+  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${backend}/CMakeLists.txt)
+    add_subdirectory(${backend})
+  endif()
+endforeach()

@@ -14,3 +14,11 @@ target_include_directories(polarig_sim SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
 # Lets the per-pixel noise loop use vector sqrt (no errno for negative input,
 # which cannot occur there).
 target_compile_options(polarig_sim PRIVATE -fno-math-errno)
+
+# Simulated protocol peers: real GigE Vision and Modbus endpoints whose state is
+# the simulated world's, so the hardware back ends can drive a simulated stage.
+foreach(peer gige modbus stage)
+  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${peer}/CMakeLists.txt)
+    add_subdirectory(${peer})
+  endif()
+endforeach()

@@ -74,6 +74,52 @@ Status Light::setPattern(const Pattern& pattern) {
   return guarded("set_pattern", [&] { return backend_->setPattern(pattern, intensities); });
 }
 
+Status LightBackend::uploadTable(const std::vector<std::vector<float>>&) {
+  return makeError(ErrorCode::NotAllowed, "unsupported", "this light controller cannot sequence a pattern table");
+}
+Status LightBackend::selectEntry(std::size_t) {
+  return makeError(ErrorCode::NotAllowed, "unsupported", "this light controller cannot sequence a pattern table");
+}
+Result<std::size_t> LightBackend::liveEntry() {
+  return makeError(ErrorCode::NotAllowed, "unsupported", "this light controller cannot sequence a pattern table");
+}
+
+bool Light::canSequence() const {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return backend_->canSequence();
+}
+
+Status Light::uploadTable(const std::vector<Pattern>& patterns) {
+  std::vector<std::vector<float>> table;
+  table.reserve(patterns.size());
+  for (const Pattern& p : patterns) {
+    if (p.kind == Pattern::Kind::Point && p.led >= static_cast<int>(leds_.size()))
+      return paramError("pattern", "unknown_pattern",
+                        "LED " + std::to_string(p.led) + " does not exist on this rig");
+    table.push_back(p.intensities(leds_));
+  }
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return guarded("upload_table", [&] { return backend_->uploadTable(table); });
+}
+
+Status Light::selectEntry(std::size_t entry) {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  return guarded("select_entry", [&] { return backend_->selectEntry(entry); });
+}
+
+Result<std::size_t> Light::liveEntry() {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  std::size_t entry = 0;
+  Status st = guarded("live_entry", [&]() -> Status {
+    auto r = backend_->liveEntry();
+    if (!r) return std::move(r).error();
+    entry = r.value();
+    return {};
+  });
+  if (!st) return std::move(st).error();
+  return entry;
+}
+
 Polarizer::Polarizer(std::string id, std::string backend_name, DeviceTiming timing,
                      std::unique_ptr<PolarizerBackend> backend)
     : Device(std::move(id), DeviceKind::Polarizer, std::move(backend_name), timing),
@@ -115,6 +161,23 @@ Result<TimeNs> TriggerOutput::fire() {
   });
   if (!st) return std::move(st).error();
   return t;
+}
+
+Result<std::vector<ExposureEdge>> TriggerBackend::exposureEdges(TimeNs, TimeNs) {
+  return std::vector<ExposureEdge>{};
+}
+
+Result<std::vector<ExposureEdge>> TriggerOutput::exposureEdges(TimeNs fired_ns, TimeNs deadline_ns) {
+  std::lock_guard<std::mutex> g(call_mutex_);
+  std::vector<ExposureEdge> edges;
+  Status st = guarded("exposure_edges", [&]() -> Status {
+    auto r = backend_->exposureEdges(fired_ns, deadline_ns);
+    if (!r) return std::move(r).error();
+    edges = std::move(r).value();
+    return {};
+  });
+  if (!st) return std::move(st).error();
+  return edges;
 }
 
 }  // namespace polarig::drivers

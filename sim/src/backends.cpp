@@ -1,7 +1,7 @@
 #include "polarig/sim/backends.h"
 
 #include "polarig/sim/world.h"
-#include "sim_backends.h"
+#include "polarig/sim/devices.h"
 
 namespace polarig::sim {
 

@@ -20,7 +20,7 @@
 #include "faults.h"
 #include "polarig/sim/scene.h"
 #include "random.h"
-#include "sim_backends.h"
+#include "polarig/sim/devices.h"
 
 namespace polarig::sim {
 namespace {

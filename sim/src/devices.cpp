@@ -4,7 +4,7 @@
 #include <set>
 
 #include "faults.h"
-#include "sim_backends.h"
+#include "polarig/sim/devices.h"
 
 namespace polarig::sim {
 namespace {

@@ -16,6 +16,17 @@ class LightBackend : public BackendBase {
   // Returns once the command is accepted; the light is settled
   // DeviceTiming::latency_ns later.
   virtual Status setPattern(const Pattern& pattern, const std::vector<float>& intensities) = 0;
+
+  // Hardware sequencing: a controller that holds a table of patterns and
+  // advances one entry on each trigger pulse, so that a take needs no light
+  // command between shots. Back ends without it keep these defaults.
+  virtual bool canSequence() const { return false; }
+  // Stores the take's table and arms the controller at entry 0.
+  virtual Status uploadTable(const std::vector<std::vector<float>>& table);
+  // Re-arms the controller so that the next pulse shows `entry` (a retried shot).
+  virtual Status selectEntry(std::size_t entry);
+  // The table entry that was live at the most recent trigger pulse.
+  virtual Result<std::size_t> liveEntry();
 };
 
 class Light final : public Device {
@@ -25,6 +36,10 @@ class Light final : public Device {
 
   Status setPattern(const Pattern& pattern);
   Status safe() { return setPattern(Pattern::dark()); }
+  bool canSequence() const;
+  Status uploadTable(const std::vector<Pattern>& patterns);
+  Status selectEntry(std::size_t entry);
+  Result<std::size_t> liveEntry();
   const std::vector<Vec3>& leds() const { return leds_; }
 
  protected:

@@ -1,5 +1,5 @@
-// Factories of the sim back ends (internal to polarig_sim; the public entry
-// point is registerBackends in polarig/sim/backends.h).
+// Factories of the sim back ends, one per role. registerBackends (backends.h)
+// uses them; the simulated protocol peers (sim/gige, sim/modbus) reuse them.
 #pragma once
 
 #include <memory>
