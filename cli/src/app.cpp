@@ -275,6 +275,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   std::string expression, protocol, take_id;
   bool wait = false, immediate = false;
   double wait_timeout_s = 600.0;
+  double recon_wait_s = 60.0;
   auto* c_start = capture->add_subcommand("start", "start a take of an expression");
   c_start->add_option("EXPRESSION", expression, "expression name ([A-Za-z0-9._-], 1-64)")
       ->required();
@@ -285,11 +286,16 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       ->add_option("--wait-timeout", wait_timeout_s,
                    "with --wait: give up waiting after S seconds (default 600)")
       ->check(CLI::PositiveNumber);
+  c_start
+      ->add_option("--recon-wait", recon_wait_s,
+                   "with --wait: after a complete take, wait up to S seconds for the daemon's "
+                   "reconstruction and its retake advice (default 60; 0: do not wait)")
+      ->check(CLI::NonNegativeNumber);
   c_start->callback([&, proto_opt] {
     action = [&, proto_opt](Context& ctx) {
       json p = {{"expression", expression}};
       if (proto_opt->count()) p["protocol"] = protocol;
-      if (wait) return runCaptureStartWait(ctx, p, wait_timeout_s, ::isatty(STDERR_FILENO) == 1);
+      if (wait) return runCaptureStartWait(ctx, p, wait_timeout_s, recon_wait_s, ::isatty(STDERR_FILENO) == 1);
       json result;
       if (int rc = ctx.call("capture.start", p, result); rc != kExitOk) return rc;
       ctx.print(result, formatResult);
@@ -480,11 +486,22 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
   recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
       ->check(CLI::PositiveNumber);
+  const reconstruction::ReconOptions recon_defaults;
+  double recon_sigma_d = recon_defaults.diffuse_normal_sigma_px;
+  double recon_sigma_s = recon_defaults.specular_normal_sigma_px;
+  recon->add_option("--diffuse-sigma", recon_sigma_d, "Gaussian filter of the diffuse normals, pixels (0: off)")
+      ->check(CLI::Range(0.0, 20.0))
+      ->capture_default_str();
+  recon->add_option("--specular-sigma", recon_sigma_s, "Gaussian filter of the specular normals, pixels (0: off)")
+      ->check(CLI::Range(0.0, 20.0))
+      ->capture_default_str();
   recon->callback([&, recon_cam_opt] {
     action = [&, recon_cam_opt](Context& ctx) {
       reconstruction::ReconOptions o;
       if (recon_cam_opt->count()) o.camera = recon_camera;
       o.threads = recon_threads;
+      o.diffuse_normal_sigma_px = recon_sigma_d;
+      o.specular_normal_sigma_px = recon_sigma_s;
       auto r = reconstruction::reconstructTake(recon_dir, o);
       if (!r) {
         // One line naming the file or shot; bad input is exit status 2.

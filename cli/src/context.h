@@ -54,8 +54,10 @@ class Context {
 };
 
 // The long-running subcommands (watch.cpp).
+// After a complete take whose reconstruction is pending, waits up to
+// `recon_wait_s` more (within the overall timeout) for its verdict.
 int runCaptureStartWait(Context& ctx, const nlohmann::json& start_params, double wait_timeout_s,
-                        bool progress_tty);
+                        double recon_wait_s, bool progress_tty);
 int runEvents(Context& ctx, const std::vector<std::string>& topics);
 // Prints a capture.wait result and turns its status into an exit code.
 int reportTakeOutcome(Context& ctx, const nlohmann::json& outcome,

@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 
 #include "context.h"
 #include "polarig/cli/format.h"
@@ -130,7 +131,7 @@ int reportTakeOutcome(Context& ctx, const json& outcome, const json& reconstruct
 }
 
 int runCaptureStartWait(Context& ctx, const json& start_params, double wait_timeout_s,
-                        bool progress_tty) {
+                        double recon_wait_s, bool progress_tty) {
   if (int rc = ctx.connect(); rc != kExitOk) return rc;
   json ignored;
   // Subscribe before starting, so not even take.started can be missed.
@@ -256,14 +257,46 @@ int runCaptureStartWait(Context& ctx, const json& start_params, double wait_time
           Millis(static_cast<Millis::rep>(std::ceil(left_s) * 1000.0)) + ctx.callTimeout());
       rc != kExitOk)
     return rc;
-  // Reconstruction runs after the take; pick up its verdict only if it is
-  // already here rather than hold the operator up for it.
-  for (EventResult ev = ctx.client().nextEvent(Millis(0)); ev.ok();
-       ev = ctx.client().nextEvent(Millis(0))) {
-    if (ev.params.is_object() && ev.params.value("take_id", json()) == take_id &&
-        stringField(ev.params, "type") == "reconstruction.completed")
+  // The daemon reconstructs a complete take after it ends (qc.state
+  // "pending"): wait for the verdict, bounded, so the operator learns at
+  // once whether to retake. Events already here are read without waiting.
+  const json qc = outcome.is_object() ? outcome.value("qc", json()) : json();
+  bool pending = qc.is_object() && stringField(qc, "state") == "pending" && reconstruction.is_null();
+  const auto recon_deadline =
+      std::min(deadline, SteadyClock::now() + Millis(static_cast<Millis::rep>(recon_wait_s * 1000.0)));
+  if (pending && recon_wait_s > 0) ctx.err() << "polarig: reconstructing take " << take_text << "...\n" << std::flush;
+  std::string recon_failure;
+  for (;;) {
+    const auto now = SteadyClock::now();
+    const bool waiting = pending && now < recon_deadline;
+    const Millis slice = waiting ? std::min(kSlice, std::chrono::ceil<Millis>(recon_deadline - now)) : Millis(0);
+    EventResult ev = ctx.client().nextEvent(slice);
+    if (ev.status == ClientStatus::kTimeout && waiting) continue;
+    if (!ev.ok()) break;  // drained, interrupted or disconnected: report what is known
+    if (!ev.params.is_object() || ev.params.value("take_id", json()) != take_id) continue;
+    const std::string type = stringField(ev.params, "type");
+    if (type == "reconstruction.completed") {
       reconstruction = ev.params.value("metrics", ev.params);
+      pending = false;
+      const json secs = ev.params.value("seconds", json());
+      char took[32] = "?";
+      if (secs.is_number()) std::snprintf(took, sizeof took, "%.1f", secs.get<double>());
+      ctx.err() << "polarig: reconstructed in " << took << " s: maps in " << stringField(outcome, "path")
+                << "/recon/\n";
+    } else if (type == "reconstruction.failed") {
+      recon_failure = stringField(ev.params, "message");
+      pending = false;
+    }
   }
+  if (!recon_failure.empty()) ctx.err() << "polarig: reconstruction failed: " << recon_failure << "\n";
+  if (!pending && qc.is_object()) {
+    // The verdict is in take.json now: show the stored qc, not "pending".
+    CallResult again = ctx.rawCall("capture.wait", {{"take_id", take_id}, {"timeout_s", 1}}, ctx.callTimeout());
+    if (again.ok() && again.result.is_object()) outcome = again.result;
+  }
+  if (pending && recon_wait_s > 0)
+    ctx.err() << "polarig: reconstruction of take " << take_text << " not finished after " << recon_wait_s
+              << " s; its verdict goes into take.json \"qc\" (polarig capture wait " << take_text << ")\n";
   return reportTakeOutcome(ctx, outcome, reconstruction);
 }
 

@@ -364,6 +364,10 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     rig.motion_retake_threshold = r.num("motion_retake_threshold", 0.02, 0.0, 10.0);
     rig.reconstruct_after_take = r.boolean("after_take", true);
     rig.reconstruction_queue = static_cast<std::size_t>(r.integer("queue", 4, 1, 1000));
+    if (r.has("diffuse_normal_sigma_px"))
+      rig.diffuse_normal_sigma_px = r.num("diffuse_normal_sigma_px", 0.0, 0.0, 20.0);
+    if (r.has("specular_normal_sigma_px"))
+      rig.specular_normal_sigma_px = r.num("specular_normal_sigma_px", 0.0, 0.0, 20.0);
     r.noOthers();
   }
   top.noOthers();

@@ -446,6 +446,13 @@ Result<json> CaptureService::captureStart(const json& params) {
   return beginTakeLocked(QueueItem{"", expression.value(), protocol->name, false, ""});
 }
 
+void CaptureService::recordQc(const std::string& take_id, const std::filesystem::path& take_dir, const json& qc) {
+  if (auto st = store_.setTakeQc(take_dir, qc); !st)
+    spdlog::error("[{}] qc not recorded in take.json: {}", take_id, st.error().message);
+  std::lock_guard<std::mutex> g(mutex_);
+  if (auto it = ended_.find(take_id); it != ended_.end()) it->second["qc"] = qc;
+}
+
 json CaptureService::takeResultLocked(const std::string& take_id) const {
   auto it = ended_.find(take_id);
   return it == ended_.end() ? json() : it->second;
@@ -624,6 +631,8 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
     timing["actual_over_planned"] = static_cast<double>(outcome.ended_ns - outcome.started_ns) /
                                     static_cast<double>(outcome.plan.duration_ns);
   json fields = {{"timing", timing}};
+  // The reconstruction's verdict replaces this when it ends (ReconstructionWorker).
+  if (recon_ && st == sequencer::TakeStatus::Complete) fields["qc"] = {{"state", "pending"}};
   if (error)
     fields["error"] = {{"reason", error->reason}, {"message", error->message}, {"device", error->device}};
   Status fin = run->recorder->finish(status, fields);

@@ -74,6 +74,9 @@ class CaptureService {
 
   // Where complete takes go to be reconstructed (none: not reconstructed).
   void setReconstruction(ReconstructionWorker* worker) { recon_ = worker; }
+  // A take's reconstruction verdict: into its take.json and into the answer
+  // capture.wait gives for it. Any thread.
+  void recordQc(const std::string& take_id, const std::filesystem::path& take_dir, const json& qc);
   // Called from the server when events are dropped, for the counters.
   void setEventsDroppedSource(std::function<std::uint64_t()> f);
   // Device state changes (from the device kit's listeners).

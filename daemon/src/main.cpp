@@ -16,6 +16,7 @@
 #include "polarig/common/socket_path.h"
 #include "polarig/config/rig_config.h"
 #include "polarig/protocol/server.h"
+#include "polarig/reconstruction/reconstruct.h"
 #include "polarig/sim/backends.h"
 #include "polarig/storage/session_store.h"
 
@@ -25,6 +26,16 @@ namespace {
 int fail(const std::string& why, int code = 1) {
   std::fprintf(stderr, "polarigd: %s\n", why.c_str());
   return code;
+}
+
+// What the daemon's reconstructions use: the library's defaults, with the
+// rig config's "reconstruction" settings on top.
+polarig::reconstruction::ReconOptions reconOptions(const polarig::config::RigConfig& cfg) {
+  polarig::reconstruction::ReconOptions o;
+  o.motion_retake_threshold = cfg.motion_retake_threshold;
+  if (cfg.diffuse_normal_sigma_px) o.diffuse_normal_sigma_px = *cfg.diffuse_normal_sigma_px;
+  if (cfg.specular_normal_sigma_px) o.specular_normal_sigma_px = *cfg.specular_normal_sigma_px;
+  return o;
 }
 
 }  // namespace
@@ -101,8 +112,11 @@ int main(int argc, char** argv) {
   std::unique_ptr<daemon::ReconstructionWorker> recon;
   if (cfg.reconstruct_after_take) {
     recon = std::make_unique<daemon::ReconstructionWorker>(
-        cfg.reconstruction_queue, cfg.motion_retake_threshold,
-        [&server](const std::string& type, nlohmann::json fields) { server.publish(type, std::move(fields)); });
+        cfg.reconstruction_queue, reconOptions(cfg),
+        [&server](const std::string& type, nlohmann::json fields) { server.publish(type, std::move(fields)); },
+        [&service](const std::string& take_id, const std::filesystem::path& dir, const nlohmann::json& qc) {
+          service.recordQc(take_id, dir, qc);
+        });
     service.setReconstruction(recon.get());
   }
   for (drivers::Device* d : rig.value()->all())

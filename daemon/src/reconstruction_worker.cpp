@@ -8,10 +8,34 @@
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::daemon {
+namespace {
 
-ReconstructionWorker::ReconstructionWorker(std::size_t queue_bound, double motion_retake_threshold,
-                                           Publish publish)
-    : bound_(queue_bound), motion_threshold_(motion_retake_threshold), publish_(std::move(publish)),
+// take.json's "qc": the verdict and the per-camera fractions an operator
+// acts on; the full metrics stay in recon/<camera>/recon.json.
+nlohmann::json qcOf(const nlohmann::json& metrics, double seconds) {
+  nlohmann::json cameras = nlohmann::json::object();
+  const nlohmann::json per_camera = metrics.value("cameras", nlohmann::json::object());
+  for (const auto& [id, m] : per_camera.items()) {
+    nlohmann::json c = nlohmann::json::object();
+    for (const char* key : {"valid_fraction", "saturated_fraction", "specular_negative_fraction"})
+      if (m.contains(key)) c[key] = m.at(key);
+    c["motion_score"] = m.contains("motion") ? m.at("motion").value("score", nlohmann::json()) : nlohmann::json();
+    cameras[id] = c;
+  }
+  return {{"state", "done"},
+          {"retake_advised", metrics.value("retake_advised", false)},
+          {"reasons", metrics.value("reasons", nlohmann::json::array())},
+          {"motion_score", metrics.value("motion_score", nlohmann::json())},
+          {"cameras", cameras},
+          {"seconds", seconds}};
+}
+
+}  // namespace
+
+ReconstructionWorker::ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options,
+                                           Publish publish, RecordQc record_qc)
+    : bound_(queue_bound), options_(std::move(options)), publish_(std::move(publish)),
+      record_qc_(std::move(record_qc)),
       thread_([this] { run(); }) {}
 
 ReconstructionWorker::~ReconstructionWorker() { stop(); }
@@ -27,6 +51,7 @@ void ReconstructionWorker::submit(const std::string& take_id, const std::filesys
     ++skipped_;
   }
   spdlog::warn("[{}] reconstruction skipped: {} takes already waiting", take_id, bound_);
+  recordQc({take_id, take_dir}, {{"state", "skipped"}, {"reason", "backlog_full"}});
   publish_("reconstruction.failed",
            {{"take_id", take_id}, {"path", take_dir.string()}, {"reason", "backlog_full"},
             {"message", "reconstruction is behind; run polarig reconstruct " + take_dir.string() + " later"}});
@@ -42,6 +67,10 @@ void ReconstructionWorker::stop() {
     cv_.notify_one();
   }
   if (thread_.joinable()) thread_.join();
+}
+
+void ReconstructionWorker::recordQc(const Job& job, const nlohmann::json& qc) {
+  if (record_qc_) record_qc_(job.take_id, job.dir, qc);
 }
 
 nlohmann::json ReconstructionWorker::counters() const {
@@ -66,15 +95,14 @@ void ReconstructionWorker::run() {
       jobs_.pop_front();
       busy_ = true;
     }
-    reconstruction::ReconOptions options;
-    options.motion_retake_threshold = motion_threshold_;
-    auto r = reconstruction::reconstructTake(job.dir, options);
+    auto r = reconstruction::reconstructTake(job.dir, options_);
     {
       std::lock_guard<std::mutex> g(mutex_);
       busy_ = false;
       ++(r ? completed_ : failed_);
     }
     if (r) {
+      recordQc(job, qcOf(r->metrics, r->seconds));
       spdlog::info("[{}] reconstructed in {:.2f} s{}", job.take_id, r->seconds,
                    r->metrics.value("retake_advised", false) ? ": retake advised" : "");
       publish_("reconstruction.completed", {{"take_id", job.take_id}, {"path", job.dir.string()},
@@ -82,6 +110,7 @@ void ReconstructionWorker::run() {
                                             {"seconds", r->seconds}});
     } else {
       spdlog::error("[{}] reconstruction failed: {}", job.take_id, r.error().message);
+      recordQc(job, {{"state", "failed"}, {"reason", r.error().reason}, {"message", r.error().message}});
       publish_("reconstruction.failed", {{"take_id", job.take_id}, {"path", job.dir.string()},
                                          {"reason", r.error().reason}, {"message", r.error().message}});
     }

@@ -17,12 +17,19 @@
 
 #include <nlohmann/json.hpp>
 
+#include "polarig/reconstruction/reconstruct.h"
+
 namespace polarig::daemon {
 
 class ReconstructionWorker {
  public:
   using Publish = std::function<void(const std::string&, nlohmann::json)>;
-  ReconstructionWorker(std::size_t queue_bound, double motion_retake_threshold, Publish publish);
+  // Stores a take's QC verdict (take.json "qc") once its reconstruction ended.
+  using RecordQc = std::function<void(const std::string& take_id, const std::filesystem::path& take_dir,
+                                      const nlohmann::json& qc)>;
+  // `options` (motion threshold, normal filters) is used for every take.
+  ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options, Publish publish,
+                       RecordQc record_qc = {});
   ~ReconstructionWorker();
 
   void submit(const std::string& take_id, const std::filesystem::path& take_dir);
@@ -38,10 +45,12 @@ class ReconstructionWorker {
     std::filesystem::path dir;
   };
   void run();
+  void recordQc(const Job& job, const nlohmann::json& qc);
 
   const std::size_t bound_;
-  const double motion_threshold_;
+  const reconstruction::ReconOptions options_;
   Publish publish_;
+  RecordQc record_qc_;
   mutable std::mutex mutex_;
   std::condition_variable cv_;
   std::deque<Job> jobs_;

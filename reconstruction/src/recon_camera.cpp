@@ -64,9 +64,36 @@ void toFloat(float* __restrict out, std::uint8_t* __restrict sat, const std::uin
 
 struct Params {
   float k = 4, inv_epd = 0.25f, rn2 = 4, min_signal = 0, scale = 1;
+  // Filtered normals: runBand stores the unnormalised vectors (zero where
+  // invalid) and finishNormals() normalises after the spatial filter.
+  bool defer_diffuse = false, defer_specular = false;
   // View ray in the rig frame for pixel (x, y): dir = x * ax + b(y).
   double rt[9];  // R^T row-major
   double fx = 1, fy = 1, cx = 0, cy = 0;
+};
+
+// Reflection vectors (unnormalised) to unit half vectors h = norm(r/|r| + v),
+// v the unit vector from the surface toward the camera = -(view ray); the
+// view ray of pixel x in this row is x * a + b. Zero where ok is 0.
+inline void halfVectors(float* __restrict qx, float* __restrict qy, float* __restrict qz,
+                        const float* __restrict ok, int n, float x0, float ax, float ay, float az, float bx,
+                        float by, float bz) {
+  for (int i = 0; i < n; ++i) {
+    const float xf = x0 + static_cast<float>(i);
+    const float rx = xf * ax + bx, ry = xf * ay + by, rz = xf * az + bz;
+    const float vinv = -1.0f / std::sqrt(rx * rx + ry * ry + rz * rz);
+    const float linv = 1.0f / (std::sqrt(qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i]) + 1e-30f);
+    const float hx = qx[i] * linv + rx * vinv, hy = qy[i] * linv + ry * vinv, hz = qz[i] * linv + rz * vinv;
+    const float hinv = ok[i] / (std::sqrt(hx * hx + hy * hy + hz * hz) + 1e-30f);
+    qx[i] = hx * hinv;
+    qy[i] = hy * hinv;
+    qz[i] = hz * hinv;
+  }
+}
+
+// View rays of one row in the rig frame: dir(x) = x * a + b (not unit).
+struct RowRays {
+  float ax, ay, az, bx, by, bz;
 };
 
 struct Outputs {
@@ -77,6 +104,14 @@ struct Outputs {
   std::uint8_t* mask = nullptr;
   std::size_t stride3 = 0, stride1 = 0;  // floats per row; mask bytes per row == stride1
 };
+
+RowRays rowRays(const Params& p, int y) {
+  const double v_cam = (y - p.cy) / p.fy, u0 = -p.cx / p.fx;
+  return {static_cast<float>(p.rt[0] / p.fx), static_cast<float>(p.rt[3] / p.fx),
+          static_cast<float>(p.rt[6] / p.fx), static_cast<float>(p.rt[0] * u0 + p.rt[1] * v_cam + p.rt[2]),
+          static_cast<float>(p.rt[3] * u0 + p.rt[4] * v_cam + p.rt[5]),
+          static_cast<float>(p.rt[6] * u0 + p.rt[7] * v_cam + p.rt[8])};
+}
 
 struct Counts {
   std::uint64_t valid = 0, no_signal = 0, saturated = 0, specular_negative = 0;
@@ -115,13 +150,7 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
   if (!dark) std::fill(darkrow, darkrow + kChunk, black);
 
   for (int y = y0; y < y1; ++y) {
-    // View rays of this row: dir(x) = x * a + b.
-    const float ax = static_cast<float>(p.rt[0] / p.fx), ay = static_cast<float>(p.rt[3] / p.fx),
-                az = static_cast<float>(p.rt[6] / p.fx);
-    const double v_cam = (y - p.cy) / p.fy, u0 = -p.cx / p.fx;
-    const float bx = static_cast<float>(p.rt[0] * u0 + p.rt[1] * v_cam + p.rt[2]);
-    const float by = static_cast<float>(p.rt[3] * u0 + p.rt[4] * v_cam + p.rt[5]);
-    const float bz = static_cast<float>(p.rt[6] * u0 + p.rt[7] * v_cam + p.rt[8]);
+    const auto [ax, ay, az, bx, by, bz] = rowRays(p, y);
     for (int x0 = 0; x0 < width; x0 += kChunk) {
       const int n = std::min(kChunk, width - x0);
       if (dark) {
@@ -194,7 +223,7 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
         const float* __restrict f = points ? nullptr : fc;
         for (int i = 0; i < n; ++i) {
           const float len = std::sqrt(lx[i] * lx[i] + ly[i] * ly[i] + lz[i] * lz[i]);
-          const float inv = okf[i] / (len + 1e-30f);
+          const float inv = p.defer_diffuse ? okf[i] : okf[i] / (len + 1e-30f);
           // Gradients: 2 * full cross; point lights: 2 |g| (cross = D / 2).
           arow[i] = okf[i] * 2.0f * scale * (f ? f[i] : len);
           lx[i] *= inv;
@@ -214,19 +243,16 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
         float* __restrict qy = sy;
         float* __restrict qz = sz;
         const float* __restrict s_full = sf;
-        for (int i = 0; i < n; ++i) {
-          const float xf = static_cast<float>(x0 + i);
-          // v: unit vector from the surface toward the camera = -(view ray).
-          const float rx = xf * ax + bx, ry = xf * ay + by, rz = xf * az + bz;
-          const float vinv = -1.0f / std::sqrt(rx * rx + ry * ry + rz * rz);
-          const float linv = 1.0f / (std::sqrt(qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i]) + 1e-30f);
-          const float hx = qx[i] * linv + rx * vinv, hy = qy[i] * linv + ry * vinv, hz = qz[i] * linv + rz * vinv;
-          const float hinv = okf[i] / (std::sqrt(hx * hx + hy * hy + hz * hz) + 1e-30f);
-          qx[i] = hx * hinv;
-          qy[i] = hy * hinv;
-          qz[i] = hz * hinv;
-          arow[i] = okf[i] * scale * s_full[i];
+        if (p.defer_specular) {
+          for (int i = 0; i < n; ++i) {
+            qx[i] *= okf[i];
+            qy[i] *= okf[i];
+            qz[i] *= okf[i];
+          }
+        } else {
+          halfVectors(qx, qy, qz, okf, n, static_cast<float>(x0), ax, ay, az, bx, by, bz);
         }
+        for (int i = 0; i < n; ++i) arow[i] = okf[i] * scale * s_full[i];
         float* __restrict nrow = o.ns + static_cast<std::size_t>(y) * o.stride3 + 3 * static_cast<std::size_t>(x0);
         for (int i = 0; i < n; ++i) {
           nrow[3 * i + 0] = qz[i];
@@ -266,6 +292,54 @@ void parallelRows(int height, int threads, F&& f) {
     pool.emplace_back([&, t] { f(t, height * t / threads, height * (t + 1) / threads); });
   f(0, 0, height / threads);
   for (auto& th : pool) th.join();
+}
+
+// The spatial filter of the normals: a Gaussian over the deferred vectors,
+// then unit length (diffuse) or the half vector (specular). The vectors are
+// zero where the pixel is invalid and carry the albedo as their length, so
+// the filter is a signal-weighted mean of directions that invalid pixels and
+// the background do not reach; only the direction is kept, so the weights
+// need no renormalising. Albedo maps are not filtered.
+void finishNormals(cv::Mat& vectors, const cv::Mat& mask, double sigma_px, bool half_vector, const Params& p,
+                   int threads) {
+  if (sigma_px > 0) cv::GaussianBlur(vectors, vectors, cv::Size(0, 0), sigma_px, sigma_px, cv::BORDER_REPLICATE);
+  parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
+    std::vector<float> planes(4 * static_cast<std::size_t>(kChunk));
+    float* qx = planes.data();
+    float* qy = qx + kChunk;
+    float* qz = qy + kChunk;
+    float* ok = qz + kChunk;
+    for (int y = y0; y < y1; ++y) {
+      const RowRays r = rowRays(p, y);
+      float* row = vectors.ptr<float>(y);
+      const std::uint8_t* m = mask.ptr<std::uint8_t>(y);
+      for (int x0 = 0; x0 < vectors.cols; x0 += kChunk) {
+        const int n = std::min(kChunk, vectors.cols - x0);
+        float* v = row + 3 * static_cast<std::size_t>(x0);
+        for (int i = 0; i < n; ++i) {
+          qz[i] = v[3 * i + 0];
+          qy[i] = v[3 * i + 1];
+          qx[i] = v[3 * i + 2];
+          ok[i] = m[x0 + i] ? 1.0f : 0.0f;
+        }
+        if (half_vector) {
+          halfVectors(qx, qy, qz, ok, n, static_cast<float>(x0), r.ax, r.ay, r.az, r.bx, r.by, r.bz);
+        } else {
+          for (int i = 0; i < n; ++i) {
+            const float inv = ok[i] / (std::sqrt(qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i]) + 1e-30f);
+            qx[i] *= inv;
+            qy[i] *= inv;
+            qz[i] *= inv;
+          }
+        }
+        for (int i = 0; i < n; ++i) {
+          v[3 * i + 0] = qz[i];
+          v[3 * i + 1] = qy[i];
+          v[3 * i + 2] = qx[i];
+        }
+      }
+    }
+  });
 }
 
 double median(std::vector<float>& v) {
@@ -453,6 +527,8 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   p.fy = cam.fy;
   p.cx = cam.cx;
   p.cy = cam.cy;
+  p.defer_diffuse = opt.diffuse_normal_sigma_px > 0;
+  p.defer_specular = opt.specular_normal_sigma_px > 0;
 
   double ambient = 0;
   std::string ambient_source = "dark frame";
@@ -499,6 +575,10 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   parallelRows(h, threads, [&](int t, int y0, int y1) {
     counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, o, w, maxv, y0, y1);
   });
+  if (diffuse && p.defer_diffuse)
+    finishNormals(maps.normal_diffuse, maps.mask, opt.diffuse_normal_sigma_px, false, p, threads);
+  if (plan.specular && p.defer_specular)
+    finishNormals(maps.normal_specular, maps.mask, opt.specular_normal_sigma_px, true, p, threads);
   Counts c;
   for (const Counts& x : counts) {
     c.valid += x.valid;
@@ -542,6 +622,8 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                {"parameters",
                 {{"noise_k", opt.noise_k},
                  {"smooth_sigma_px", opt.smooth_sigma_px},
+                 {"diffuse_normal_sigma_px", opt.diffuse_normal_sigma_px},
+                 {"specular_normal_sigma_px", opt.specular_normal_sigma_px},
                  {"min_signal", opt.min_signal},
                  {"min_signal_dn", p.min_signal},
                  {"electrons_per_dn", opt.electrons_per_dn},

@@ -978,4 +978,19 @@ Status SessionStore::takeEnded(const std::string& take_id, const std::string& st
   return impl_->setTakeStatus(session_id, dir, take_id, status, false);
 }
 
+Status SessionStore::setTakeQc(const fs::path& take_dir, const json& qc) {
+  // One writer of ended takes' manifests at a time (init's recovery and
+  // session bookkeeping take the same lock).
+  std::lock_guard<std::mutex> g(impl_->mutex);
+  const fs::path file = take_dir / kTakeFile;
+  std::error_code ec;
+  if (!fs::exists(file, ec))
+    return makeError(ErrorCode::NotFound, "no_such_take", file.string() + ": no take manifest");
+  auto m = readJson(file);
+  if (!m) return std::move(m).error();
+  json manifest = std::move(m).value();
+  manifest["qc"] = qc;
+  return writeJson(file, manifest);
+}
+
 }  // namespace polarig::storage

@@ -131,6 +131,13 @@ TEST_F(CaptureTest, EveryCompleteTakeIsReconstructedInTheBackground) {
       EXPECT_TRUE(fs::exists(dir / f)) << dir / f;
   }
   EXPECT_TRUE(e.at("metrics").contains("retake_advised"));
+  // The verdict is the take's qc now, in capture.wait and in take.json.
+  const json again = c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 5}});
+  EXPECT_EQ(again.at("qc").at("state"), "done") << again.dump();
+  EXPECT_EQ(again.at("qc").at("retake_advised"), false) << again.dump();
+  EXPECT_GT(again.at("qc").at("cameras").at("cam0").at("valid_fraction").get<double>(), 0.1);
+  const json manifest = readJson(fs::path(r.at("path").get<std::string>()) / "take.json");
+  EXPECT_EQ(manifest.at("qc"), again.at("qc"));
   const json st = c.ok("rig.status");
   EXPECT_EQ(st.at("counters").at("reconstructions_completed"), 1);
 }

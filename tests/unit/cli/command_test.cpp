@@ -468,6 +468,44 @@ TEST(CliCommand, CaptureStartWaitReportsRetakeAdvice) {
   EXPECT_NE(r.out.find("advice: retake advised: subject moved"), std::string::npos) << r.out;
 }
 
+// polarigd's shape: the take ends with qc "pending", the reconstruction's
+// verdict comes later as an event, and capture.wait then answers with it.
+TEST(CliCommand, CaptureStartWaitWaitsForThePendingReconstruction) {
+  FakeServer s;
+  s.on("capture.start", [](const json& req, FakeConnection& c) {
+    c.result(req, {{"take_id", "t7"}});
+    pushTake(c, "t7", 1, "completed");
+  });
+  auto asked = std::make_shared<int>(0);
+  s.on("capture.wait", [asked](const json& req, FakeConnection& c) {
+    const bool first = (*asked)++ == 0;
+    const json qc = first ? json{{"state", "pending"}}
+                          : json{{"state", "done"}, {"retake_advised", true}, {"reasons", {"cam0: motion score 0.05"}}};
+    c.result(req, {{"take_id", "t7"}, {"status", "complete"}, {"path", "/d/t7"}, {"shots", 1}, {"qc", qc}});
+    if (first)
+      c.event("reconstruction.completed",
+              {{"take_id", "t7"}, {"seconds", 1.25}, {"metrics", {{"retake_advised", true}}}});
+  });
+  const Ran r = runAt(s, {"capture", "start", "smile", "--wait"});
+  EXPECT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("polarig: reconstructed in 1.2 s: maps in /d/t7/recon/"), std::string::npos) << r.err;
+  EXPECT_EQ(*asked, 2);
+  EXPECT_NE(r.out.find("advice: retake advised: cam0: motion score 0.05"), std::string::npos) << r.out;
+}
+
+TEST(CliCommand, CaptureStartWaitGivesUpOnASlowReconstruction) {
+  FakeServer s;
+  s.on("capture.start", [](const json& req, FakeConnection& c) {
+    c.result(req, {{"take_id", "t7"}});
+    pushTake(c, "t7", 1, "completed");
+  });
+  s.reply("capture.wait", {{"take_id", "t7"}, {"status", "complete"}, {"path", "/d/t7"}, {"shots", 1},
+                           {"qc", {{"state", "pending"}}}});
+  const Ran r = runAt(s, {"capture", "start", "smile", "--wait", "--recon-wait", "0.5"});
+  EXPECT_EQ(r.code, 0) << r.err;
+  EXPECT_NE(r.err.find("reconstruction of take t7 not finished after 0.5 s"), std::string::npos) << r.err;
+}
+
 TEST(CliCommand, CaptureStartWaitNoticesALostTerminalEvent) {
   // take.completed never arrives (dropped); rig.status shows no take, so the
   // client asks capture.wait instead of waiting out its deadline.

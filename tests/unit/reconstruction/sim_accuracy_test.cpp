@@ -5,11 +5,13 @@
 // specular normals over truth mask ∩ valid mask; diffuse albedo proportional
 // to the truth within 2 % (coefficient of variation of the ratio).
 //
-// NOT MET YET for the normals at the sim's default noise (docs/reconstruction.md
-// has the numbers; without noise the errors are 0.03-0.2 degrees, so this is
-// sensor noise, not a model error). Until then these tests guard against
-// regressions: each protocol's limit is its measured error plus about 30 %,
-// and every run prints the figures beside the 1.0 degree target.
+// With the library's default normal filters (Gaussian, 1.0 px diffuse,
+// 1.5 px specular, on the normal vectors only; albedo unfiltered) the targets
+// are met and asserted for polarized-gradient-15 and lambertian-3, and for the
+// diffuse normals of polarized-gradient-8. NOT MET: polarized-gradient-8's
+// specular normals (about 1.2 degrees: one-sided gradients double the
+// variance, and wider filters lose more detail than noise); that one limit is
+// a regression guard at measured + 30 %. docs/reconstruction.md has the numbers.
 #include <gtest/gtest.h>
 
 #include "../../sim/daemon_fixture.h"
@@ -49,7 +51,7 @@ class SimAccuracy : public ::testing::Test {
     return done.at("path").get<std::string>();
   }
 
-  // Measured (cam0/cam1, default noise) plus ~30 %; the target is kTargetDeg.
+  // The target kTargetDeg, or (where not met) measured + ~30 %.
   struct Limits {
     double diffuse_deg, specular_deg;
   };
@@ -62,6 +64,8 @@ class SimAccuracy : public ::testing::Test {
     // POLARIG_RECON_TEST_SMOOTH: a pre-filter sigma in pixels, to measure what
     // denoising buys (the targets are checked on the default, 0).
     if (const char* sm = std::getenv("POLARIG_RECON_TEST_SMOOTH")) opt.smooth_sigma_px = std::atof(sm);
+    if (const char* sd = std::getenv("POLARIG_RECON_TEST_SIGMA_D")) opt.diffuse_normal_sigma_px = std::atof(sd);
+    if (const char* ss = std::getenv("POLARIG_RECON_TEST_SIGMA_S")) opt.specular_normal_sigma_px = std::atof(ss);
     auto r = reconstruction::reconstructTake(take, opt);
     ASSERT_TRUE(r.ok()) << r.error().message;
     for (const char* cam : {"cam0", "cam1"}) {
@@ -98,12 +102,13 @@ class SimAccuracy : public ::testing::Test {
 fs::path* SimAccuracy::dir_ = nullptr;
 Daemon* SimAccuracy::daemon_ = nullptr;
 
-// Measured 1.61 / 3.62 deg.
-TEST_F(SimAccuracy, PolarizedGradient15) { score("polarized-gradient-15", true, {2.1, 4.7}); }
-// Measured 2.82 / 6.21 deg (no complement pairs: about twice the variance).
-TEST_F(SimAccuracy, PolarizedGradient8) { score("polarized-gradient-8", true, {3.7, 8.1}); }
-// Measured 1.06 deg where all three lights reach.
-TEST_F(SimAccuracy, Lambertian3) { score("lambertian-3", false, {1.4, 0.0}); }
+// Measured 0.57 / 0.85 deg (unfiltered: 1.61 / 3.62).
+TEST_F(SimAccuracy, PolarizedGradient15) { score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}); }
+// Measured 0.87 / 1.24 deg (unfiltered 2.82 / 6.21; no complement pairs: about
+// twice the variance). Specular: regression guard, target not met.
+TEST_F(SimAccuracy, PolarizedGradient8) { score("polarized-gradient-8", true, {kTargetDeg, 1.6}); }
+// Measured 0.40 deg where all three lights reach (unfiltered 1.06).
+TEST_F(SimAccuracy, Lambertian3) { score("lambertian-3", false, {kTargetDeg, 0.0}); }
 
 }  // namespace
 }  // namespace polarig::recontest

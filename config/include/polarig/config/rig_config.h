@@ -6,6 +6,7 @@
 
 #include <filesystem>
 #include <map>
+#include <optional>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -56,6 +57,8 @@ struct RigConfig {
   double motion_retake_threshold = 0.02;          // used by reconstruction QC
   bool reconstruct_after_take = true;             // the daemon reconstructs each complete take
   std::size_t reconstruction_queue = 4;           // takes waiting for reconstruction, at most
+  // Normal filters (pixels); unset: the reconstruction library's defaults.
+  std::optional<double> diffuse_normal_sigma_px, specular_normal_sigma_px;
 };
 
 // The embedded simulated rig (config/rig.sim.json, compiled in).

@@ -36,6 +36,10 @@ struct ReconOptions {
   bool previews = true;                  // PNG previews and the contact sheet
   int preview_max_width = 1024;          // previews are downscaled to at most this width
   double smooth_sigma_px = 0;            // >0: Gaussian pre-filter of every shot (trades detail for noise)
+  // >0: Gaussian filter of the normal vectors before normalisation (albedo
+  // maps stay unfiltered). Defaults: docs/reconstruction.md "Denoising".
+  double diffuse_normal_sigma_px = 1.0;
+  double specular_normal_sigma_px = 1.5;
   std::string exr_compression = "zip";   // lossless: "none", "rle", "zips", "zip", "piz"
 };
 

@@ -130,6 +130,10 @@ class SessionStore {
   // Records a take's final status in the session manifest. finish() already
   // does this; kept for callers that end a take without a recorder.
   Status takeEnded(const std::string& take_id, const std::string& status);
+  // Sets the "qc" of an ended take's take.json (the reconstruction's verdict,
+  // which arrives after the take). Rewritten atomically; every other field
+  // is kept. NotFound when there is no take.json; Storage when unwritable.
+  Status setTakeQc(const std::filesystem::path& take_dir, const nlohmann::json& qc);
 
   struct Impl;  // defined in session_store.cpp; public only so its take recorder can name it
 
