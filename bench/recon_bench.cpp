@@ -141,7 +141,7 @@ int main(int argc, char** argv) {
   ReconOptions opt;
   opt.threads = threads;
   opt.exr_compression = exr;
-  std::vector<double> per_pixel, motion, wall, cold;
+  std::vector<double> per_pixel, filter, motion, wall, cold;
   CameraMaps maps;  // reused across runs, as a long-lived worker would
   for (int i = 0; i < runs + 1; ++i) {
     const double t0 = nowMs();
@@ -158,6 +158,7 @@ int main(int argc, char** argv) {
     wall.push_back(ms);
     per_pixel.push_back(maps.info["timing"]["per_pixel_ms"].get<double>());
     motion.push_back(maps.info["timing"]["motion_ms"].get<double>());
+    filter.push_back(maps.info["timing"]["normal_filter_ms"].get<double>());
   }
   {
     std::vector<double> fresh;
@@ -178,6 +179,8 @@ int main(int argc, char** argv) {
   std::printf("per-pixel work: %.1f MB read+written, bound %.1f ms\n", bytes / 1e6, bound_ms);
   std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f\n", bench::median(per_pixel),
               bench::median(per_pixel) / bound_ms);
+  std::printf("normal filters (%.1f / %.1f px):  median %.1f ms\n", opt.diffuse_normal_sigma_px,
+              opt.specular_normal_sigma_px, bench::median(filter));
   std::printf("motion check:                 median %.1f ms\n", bench::median(motion));
   std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target < 1000 ms)\n", bench::median(wall));
 

@@ -300,9 +300,25 @@ void parallelRows(int height, int threads, F&& f) {
 // the filter is a signal-weighted mean of directions that invalid pixels and
 // the background do not reach; only the direction is kept, so the weights
 // need no renormalising. Albedo maps are not filtered.
-void finishNormals(cv::Mat& vectors, const cv::Mat& mask, double sigma_px, bool half_vector, const Params& p,
-                   int threads) {
-  if (sigma_px > 0) cv::GaussianBlur(vectors, vectors, cv::Size(0, 0), sigma_px, sigma_px, cv::BORDER_REPLICATE);
+// OpenCV's filter is single-threaded here; each thread filters a band of rows
+// into `scratch` (a band ROI reads its neighbour rows from the parent image,
+// so the result equals one whole-image pass). The kernel is cut at 2.5 sigma
+// (OpenCV's default for float images is 4 sigma: ~30 % more work for weights
+// below 1 %).
+void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, double sigma_px, bool half_vector,
+                   const Params& p, int threads) {
+  const cv::Mat* source = &vectors;
+  if (sigma_px > 0) {
+    scratch.create(vectors.size(), vectors.type());
+    const int radius = static_cast<int>(std::ceil(2.5 * sigma_px));
+    const cv::Size ksize(2 * radius + 1, 2 * radius + 1);
+    parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
+      if (y1 <= y0) return;
+      cv::Mat out = scratch.rowRange(y0, y1);
+      cv::GaussianBlur(vectors.rowRange(y0, y1), out, ksize, sigma_px, sigma_px, cv::BORDER_REPLICATE);
+    });
+    source = &scratch;
+  }
   parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
     std::vector<float> planes(4 * static_cast<std::size_t>(kChunk));
     float* qx = planes.data();
@@ -311,15 +327,17 @@ void finishNormals(cv::Mat& vectors, const cv::Mat& mask, double sigma_px, bool 
     float* ok = qz + kChunk;
     for (int y = y0; y < y1; ++y) {
       const RowRays r = rowRays(p, y);
+      const float* in_row = source->ptr<float>(y);
       float* row = vectors.ptr<float>(y);
       const std::uint8_t* m = mask.ptr<std::uint8_t>(y);
       for (int x0 = 0; x0 < vectors.cols; x0 += kChunk) {
         const int n = std::min(kChunk, vectors.cols - x0);
+        const float* in = in_row + 3 * static_cast<std::size_t>(x0);
         float* v = row + 3 * static_cast<std::size_t>(x0);
         for (int i = 0; i < n; ++i) {
-          qz[i] = v[3 * i + 0];
-          qy[i] = v[3 * i + 1];
-          qx[i] = v[3 * i + 2];
+          qz[i] = in[3 * i + 0];
+          qy[i] = in[3 * i + 1];
+          qx[i] = in[3 * i + 2];
           ok[i] = m[x0 + i] ? 1.0f : 0.0f;
         }
         if (half_vector) {
@@ -575,10 +593,14 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   parallelRows(h, threads, [&](int t, int y0, int y1) {
     counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, o, w, maxv, y0, y1);
   });
+  const double t_filter = nowMs();
   if (diffuse && p.defer_diffuse)
-    finishNormals(maps.normal_diffuse, maps.mask, opt.diffuse_normal_sigma_px, false, p, threads);
+    finishNormals(maps.normal_diffuse, maps.filter_scratch, maps.mask, opt.diffuse_normal_sigma_px, false, p,
+                  threads);
   if (plan.specular && p.defer_specular)
-    finishNormals(maps.normal_specular, maps.mask, opt.specular_normal_sigma_px, true, p, threads);
+    finishNormals(maps.normal_specular, maps.filter_scratch, maps.mask, opt.specular_normal_sigma_px, true, p,
+                  threads);
+  const double t1 = nowMs();
   Counts c;
   for (const Counts& x : counts) {
     c.valid += x.valid;
@@ -586,7 +608,6 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
     c.saturated += x.saturated;
     c.specular_negative += x.specular_negative;
   }
-  const double t1 = nowMs();
 
   double motion = 0;
   bool have_motion = false;
@@ -638,7 +659,7 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                  {"motion_retake_threshold", opt.motion_retake_threshold},
                  {"threads", threads}}},
                {"metrics", metrics},
-               {"timing", {{"per_pixel_ms", t1 - t0}, {"motion_ms", t2 - t1}}}};
+               {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter}, {"motion_ms", t2 - t1}}}};
   return {};
 }
 

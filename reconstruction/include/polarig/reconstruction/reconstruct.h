@@ -76,6 +76,7 @@ struct CameraMaps {
   cv::Mat albedo_diffuse;
   cv::Mat albedo_specular;
   cv::Mat mask;  // CV_8UC1, 255 valid
+  cv::Mat filter_scratch;  // working memory of the normal filters, kept for reuse (not an output)
   // {"methods": {...}, "skipped": {...}, "parameters": {...}, "metrics": {...},
   //  "timing": {"compute_ms"}}; metrics hold valid_fraction, saturated_fraction,
   //  specular_negative_fraction, no_signal_fraction, motion, retake_advised, reasons.
