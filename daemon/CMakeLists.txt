@@ -1,10 +1,23 @@
 # polarigd: joins every module. The service library is linked by the tests too.
-add_library(polarig_daemon STATIC src/capture_service.cpp src/methods.cpp src/reconstruction_worker.cpp
-  src/worker.cpp)
+add_library(polarig_daemon STATIC src/capture_service.cpp src/hardware.cpp src/methods.cpp
+  src/reconstruction_worker.cpp src/worker.cpp)
 target_include_directories(polarig_daemon PUBLIC src)
 target_compile_definitions(polarig_daemon PUBLIC POLARIG_VERSION="${PROJECT_VERSION}")
 target_link_libraries(polarig_daemon PUBLIC polarig_config polarig_sequencer polarig_storage
   polarig_protocol polarig_sim polarig_drivers polarig_reconstruction spdlog::spdlog PRIVATE polarig_warnings)
+
+# Every hardware back end this build has (drivers/<name>/, each present only
+# when its library was found).
+foreach(backend aravis v4l2 modbus gpio ftdi)
+  if(TARGET polarig_backend_${backend})
+    string(TOUPPER ${backend} upper)
+    target_link_libraries(polarig_daemon PUBLIC polarig_backend_${backend})
+    target_compile_definitions(polarig_daemon PRIVATE POLARIG_HAVE_${upper}=1)
+  endif()
+endforeach()
+if(TARGET polarig_backend_aravis)
+  target_link_libraries(polarig_daemon PRIVATE PkgConfig::ARAVIS)  # discovery in hardware.cpp
+endif()
 
 add_executable(polarigd src/main.cpp)
 target_link_libraries(polarigd PRIVATE polarig_daemon CLI11::CLI11 polarig_warnings)

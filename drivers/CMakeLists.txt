@@ -11,7 +11,11 @@ target_link_libraries(polarig_drivers PUBLIC polarig_common nlohmann_json::nlohm
 
 # Hardware back ends, one library each (polarig_backend_<name>), each with a
 # register<Name>Backends(BackendRegistry&) entry point the daemon calls.
-foreach(backend aravis v4l2 modbus gpio ftdi)
+# POLARIG_HARDWARE_BACKENDS (default: all) leaves some out, e.g. for a build
+# on a machine that will never drive that hardware.
+set(POLARIG_HARDWARE_BACKENDS "aravis;v4l2;modbus;gpio;ftdi" CACHE STRING
+  "hardware back ends to build (each also needs its library)")
+foreach(backend IN LISTS POLARIG_HARDWARE_BACKENDS)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${backend}/CMakeLists.txt)
     add_subdirectory(${backend})
   endif()

@@ -211,6 +211,10 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       app.add_subcommand("devices", "cameras, lights, polarizers, triggers")->require_subcommand(1);
   simple(devices->add_subcommand("list", "every device with its state"), "devices.list", none,
          formatDevices);
+  simple(devices->add_subcommand("probe",
+                                 "what hardware answers (cameras, GPIO chips, FTDI bridges, Modbus units) "
+                                 "against what the rig config expects"),
+         "devices.probe", none, formatProbe);
   std::string dev_id, dev_pattern, dev_state;
   auto* dev_set =
       devices->add_subcommand("set", "manual control for framing and focusing (no take running)");

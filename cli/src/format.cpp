@@ -248,6 +248,39 @@ std::string formatDevices(const json& result) {
   return formatObjectTable(devices, {"id", "kind", "backend", "state"});
 }
 
+std::string formatProbe(const json& result) {
+  if (!result.is_object()) return formatResult(result);
+  std::string out;
+  const json found = result.value("found", json::object());
+  for (const char* kind : {"gige", "usb3vision", "v4l2", "gpio", "ftdi"}) {
+    const json list = found.value(kind, json::array());
+    out += std::string(kind) + ": " + (list.is_array() ? std::to_string(list.size()) : std::string("?")) + " found\n";
+    if (list.is_array() && !list.empty()) {
+      json rows = json::array();
+      for (const json& item : list) {
+        json row = json::object();
+        for (const char* key : {"id", "address", "model", "serial", "name", "label", "path", "card", "vid", "pid"})
+          if (item.is_object() && item.contains(key)) row[key] = item.at(key);
+        rows.push_back(row);
+      }
+      std::vector<std::string> cols;
+      for (const auto& [key, v] : rows.front().items()) cols.push_back(key);
+      out += formatObjectTable(rows, cols);
+    }
+  }
+  const json expected = result.value("expected", json::array());
+  if (expected.is_array() && !expected.empty()) {
+    out += "\nrig config:\n";
+    out += formatObjectTable(expected, {"id", "kind", "backend", "state", "found", "problem"});
+  }
+  const json diffs = result.value("differences", json::array());
+  out += "\n";
+  if (!diffs.is_array() || diffs.empty()) return out + "no differences\n";
+  out += "differences:\n";
+  for (const json& d : diffs) out += "  " + scalarText(d) + "\n";
+  return out;
+}
+
 std::string formatSessions(const json& result) {
   const json sessions = result.is_object() ? result.value("sessions", json::array()) : result;
   if (!sessions.is_array() || sessions.empty()) return "no sessions\n";

@@ -216,6 +216,7 @@ sequencer::SequencerOptions parseSequencer(Fields& f) {
   o.frame_timeout_ns = msToNs(f.num("frame_timeout_ms", 200.0, 1.0, 60'000.0));
   o.poll_interval_ns = static_cast<TimeNs>(f.num("poll_interval_us", 200.0, 10.0, 100'000.0) * 1e3);
   o.frame_inbox = static_cast<std::size_t>(f.integer("frame_inbox", 64, 4, 100000));
+  o.light_table = f.boolean("light_table", false);
   f.noOthers();
   return o;
 }

@@ -98,6 +98,7 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
                  {"trigger_error_us", static_cast<double>(shot.trigger_ns - shot.trigger_deadline_ns) / 1e3},
                  {"skew_us", static_cast<double>(shot.skew_ns) / 1e3},
                  {"frame_times", frame_times}};
+    if (!shot.readback.empty()) in.timing["readback"] = shot.readback;
     in.frames = std::move(shot.frames);
     const std::string pattern = in.pattern, polarization = in.polarization;
     const int index = shot.index;
@@ -984,6 +985,31 @@ void CaptureService::onDeviceState(const std::string& id, drivers::DeviceState s
   worker_.post([this] {
     std::lock_guard<std::mutex> g(mutex_);
     if (state_ == RigState::Idle || state_ == RigState::Fault) setStateLocked(derivedIdleStateLocked());
+  });
+}
+
+void CaptureService::devicesProbe(const json& params, Answer answer) {
+  if (!params.is_null() && !(params.is_object() && params.empty()))
+    return answer(paramError("params", "unknown_field", "devices.probe takes no parameters"));
+  if (!prober_) return answer(notAllowed("unsupported", "this daemon has no device prober"));
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    probe_waiters_.push_back(std::move(answer));
+    if (probe_waiters_.size() > 1) return;  // shares the probe in progress
+  }
+  probe_worker_.post([this] {
+    json result;
+    try {
+      result = prober_();
+    } catch (const std::exception& e) {
+      result = {{"error", std::string("probe failed: ") + e.what()}};
+    }
+    std::vector<Answer> waiters;
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      waiters.swap(probe_waiters_);
+    }
+    for (Answer& a : waiters) a(result);
   });
 }
 

@@ -45,6 +45,12 @@ class CaptureService {
   Result<json> rigStatus() const;
   Result<json> devicesList() const;
   Result<json> devicesSet(const json& params);
+  // devices.probe (Ext): what hardware answers, against what the rig config
+  // expects. Runs the prober on its own thread (discovery takes seconds);
+  // calls arriving meanwhile share the probe in progress.
+  void devicesProbe(const json& params, Answer answer);
+  using Prober = std::function<json()>;
+  void setProber(Prober prober) { prober_ = std::move(prober); }
 
   Result<json> sessionOpen(const json& params);
   Result<json> sessionClose(const json& params);
@@ -148,6 +154,9 @@ class CaptureService {
   std::map<std::string, std::uint64_t> counters_;
   std::function<std::uint64_t()> events_dropped_;
   ReconstructionWorker* recon_ = nullptr;
+  Prober prober_;
+  std::vector<Answer> probe_waiters_;  // under mutex_; non-empty while a probe runs
+  Worker probe_worker_;                // last member: stopped (joined) first
 };
 
 }  // namespace polarig::daemon

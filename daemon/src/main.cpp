@@ -12,6 +12,7 @@
 #include <spdlog/spdlog.h>
 
 #include "capture_service.h"
+#include "hardware.h"
 #include "methods.h"
 #include "polarig/common/socket_path.h"
 #include "polarig/config/rig_config.h"
@@ -79,6 +80,7 @@ int main(int argc, char** argv) {
   drivers::BackendRegistry registry;
   Clock& clock = SteadyClock::instance();
   auto world = sim::registerBackends(registry, clock, cfg.leds, cfg.sim);
+  daemon::registerHardwareBackends(registry);
   auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
   if (!rig) return fail("bad config: " + rig.error().message, 2);
 
@@ -109,6 +111,7 @@ int main(int argc, char** argv) {
                                    server.publish(type, std::move(fields));
                                  });
   service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
+  service.setProber([&cfg, &rig] { return daemon::probeHardware(cfg.devices, *rig.value()); });
   std::unique_ptr<daemon::ReconstructionWorker> recon;
   if (cfg.reconstruct_after_take) {
     recon = std::make_unique<daemon::ReconstructionWorker>(

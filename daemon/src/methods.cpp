@@ -52,6 +52,16 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
         });
       },
       false);
+  server.addMethod(
+      "devices.probe",
+      [&svc](protocol::Call& call) {
+        auto reply = call.reply;
+        svc.devicesProbe(call.params, [reply](Result<json> r) {
+          if (r) reply->result(std::move(r).value());
+          else reply->error(r.error());
+        });
+      },
+      false);
   add("capture.pause", &CaptureService::capturePause, true);
   add("capture.resume", &CaptureService::captureResume, true);
   add("capture.abort", &CaptureService::captureAbort, true);

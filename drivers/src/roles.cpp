@@ -89,7 +89,15 @@ bool Light::canSequence() const {
   return backend_->canSequence();
 }
 
+// Asked of a light that cannot sequence, these are a wrong request, not a
+// device fault: answered here, without touching the back end or its state.
+static Error notSequencing(const std::string& id) {
+  return makeError(ErrorCode::NotAllowed, "unsupported",
+                   id + ": this light controller cannot sequence a pattern table");
+}
+
 Status Light::uploadTable(const std::vector<Pattern>& patterns) {
+  if (!canSequence()) return notSequencing(id());
   std::vector<std::vector<float>> table;
   table.reserve(patterns.size());
   for (const Pattern& p : patterns) {
@@ -103,11 +111,13 @@ Status Light::uploadTable(const std::vector<Pattern>& patterns) {
 }
 
 Status Light::selectEntry(std::size_t entry) {
+  if (!canSequence()) return notSequencing(id());
   std::lock_guard<std::mutex> g(call_mutex_);
   return guarded("select_entry", [&] { return backend_->selectEntry(entry); });
 }
 
 Result<std::size_t> Light::liveEntry() {
+  if (!canSequence()) return notSequencing(id());
   std::lock_guard<std::mutex> g(call_mutex_);
   std::size_t entry = 0;
   Status st = guarded("live_entry", [&]() -> Status {

@@ -81,6 +81,7 @@ struct Sequencer::Impl {
     TimeNs readout_end_ns = 0;     // latest expected frame arrival
     TimeNs collect_deadline_ns = 0;
     std::vector<drivers::Frame> frames;  // rig camera order
+    nlohmann::json readback = nlohmann::json::object();
     std::vector<char> have;
     std::optional<Error> error;
     bool retryable = true;
@@ -108,6 +109,9 @@ struct Sequencer::Impl {
     std::optional<Error> failure;  // ends the take Failed
     std::vector<char> captured;    // per protocol index
     std::vector<double> trigger_error_us;
+    bool light_table = false;      // the light runs the take's table
+    std::optional<std::size_t> armed_entry;  // what the next pulse shows; nullopt: unknown
+    std::vector<std::string> exposure_inputs;  // the trigger's exposure-active lines
   };
 
   // --- the one place the sequencer blocks -------------------------------
@@ -128,6 +132,8 @@ struct Sequencer::Impl {
   bool checkDevices(Take& t);
   enum class Shoot { Fired, Failed, Stopped };
   Shoot shoot(Take& t, const Work& w);
+  bool prepareLightTable(Take& t);
+  std::optional<Error> readBack(Take& t, InFlight& s);
   enum class Collect { Normal, Brief };
   void collectFront(Take& t, Collect mode);
   void finalize(Take& t, InFlight&& s);
@@ -398,6 +404,14 @@ bool Sequencer::Impl::prepare(Take& t) {
   for (const PlannedShot& shot : t.plan.shots) t.queue.push_back({shot, 0, shot.trigger_offset_ns});
 
   if (!checkDevices(t)) return false;
+  if (!prepareLightTable(t)) return false;
+  t.exposure_inputs.clear();
+  {
+    const nlohmann::json desc = rig.trigger().describe();
+    const nlohmann::json inputs = desc.value("info", nlohmann::json::object()).value("exposure_inputs", nlohmann::json::array());
+    for (const nlohmann::json& in : inputs)
+      if (in.is_object() && in.contains("name")) t.exposure_inputs.push_back(in.at("name").get<std::string>());
+  }
   // Heavy per-take work (a sim camera renders its patterns) happens here,
   // before the timed burst.
   drivers::TakeContext ctx;
@@ -420,6 +434,65 @@ bool Sequencer::Impl::prepare(Take& t) {
   return true;
 }
 
+// Uploads the take's patterns, in protocol order, as the controller's table.
+bool Sequencer::Impl::prepareLightTable(Take& t) {
+  t.light_table = false;
+  t.armed_entry.reset();
+  if (!options.light_table) return true;
+  drivers::Light& light = rig.light();
+  if (!light.canSequence()) {
+    t.failure = makeError(ErrorCode::NotAllowed, "unsupported",
+                          "sequencer.light_table is on but light " + light.id() + " (" + light.backendName() +
+                              ") cannot sequence a pattern table");
+    return false;
+  }
+  std::vector<Pattern> table;
+  for (const ShotSpec& spec : t.request.protocol.shots) table.push_back(spec.pattern);
+  if (Status st = light.uploadTable(table); !st) {
+    t.failure = fromDevice(light, std::move(st).error());
+    return false;
+  }
+  t.light_table = true;
+  t.armed_entry = 0;
+  return true;
+}
+
+// After a pulse: which table entry was live, and the cameras' exposure-active
+// edges. An error fails the shot (retryable).
+std::optional<Error> Sequencer::Impl::readBack(Take& t, InFlight& s) {
+  const int index = s.work.shot.index;
+  if (t.light_table) {
+    drivers::Light& light = rig.light();
+    Result<std::size_t> live = light.liveEntry();
+    t.armed_entry.reset();
+    if (!live) return fromDevice(light, std::move(live).error());
+    s.readback["light_entry"] = *live;
+    const std::size_t entries = t.request.protocol.shots.size();
+    t.armed_entry = (*live + 1) % entries;  // the controller advances after each pulse
+    if (*live != static_cast<std::size_t>(index))
+      return deviceError(light.id(), "light_mismatch",
+                         "Light " + light.id() + " showed table entry " + std::to_string(*live) + " for " +
+                             shotName(s.work.shot.spec, index) + " (entry " + std::to_string(index) + ").");
+  }
+  if (!t.exposure_inputs.empty()) {
+    drivers::TriggerOutput& trigger = rig.trigger();
+    Result<std::vector<drivers::ExposureEdge>> edges = trigger.exposureEdges(s.trigger_ns, s.exposure_end_ns);
+    if (!edges) return fromDevice(trigger, std::move(edges).error());
+    nlohmann::json list = nlohmann::json::array();
+    std::vector<std::string> missing = t.exposure_inputs;
+    for (const drivers::ExposureEdge& e : *edges) {
+      list.push_back({{"line", e.line}, {"offset_us", static_cast<double>(e.rising_ns - s.trigger_ns) / 1e3}});
+      missing.erase(std::remove(missing.begin(), missing.end(), e.line), missing.end());
+    }
+    s.readback["exposure_edges"] = list;
+    if (!missing.empty())
+      return deviceError(trigger.id(), "no_exposure",
+                         "No exposure-active edge from " + missing.front() + " for " +
+                             shotName(s.work.shot.spec, index) + ": that camera did not expose.");
+  }
+  return std::nullopt;
+}
+
 Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   const ShotSpec& spec = w.shot.spec;
   const bool moves = !t.polarizer || *t.polarizer != spec.polarization;
@@ -429,7 +502,13 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   if (waitFor(step.setup_ns, {}, "shot setup", StopMask::Any) == Wake::Stop) return Shoot::Stopped;
 
   drivers::Light& light = rig.light();
-  Status st = light.setPattern(spec.pattern);
+  // A sequenced light already shows this shot's entry unless the previous
+  // pulse went wrong or this is a re-shoot: then it is re-armed.
+  const bool light_ready = t.light_table && t.armed_entry == static_cast<std::size_t>(w.shot.index);
+  Status st = light_ready       ? Status{}
+              : t.light_table ? light.selectEntry(static_cast<std::size_t>(w.shot.index))
+                              : light.setPattern(spec.pattern);
+  if (t.light_table && !light_ready && st) t.armed_entry = static_cast<std::size_t>(w.shot.index);
   if (!st) {
     shotFailed(t, w, fromDevice(light, std::move(st).error()),
                light.state() != drivers::DeviceState::Disconnected);
@@ -509,6 +588,10 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
     last_deadline = std::max(last_deadline, s.trigger_ns + ct.readout_ns + ct.timeout_ns);
   }
   s.collect_deadline_ns = last_deadline;
+  if (std::optional<Error> e = readBack(t, s)) {
+    s.error = std::move(*e);  // reported when the shot is collected, its frames discarded
+    s.retryable = true;
+  }
   t.inflight.push_back(std::move(s));
   return Shoot::Fired;
 }
@@ -577,6 +660,7 @@ void Sequencer::Impl::finalize(Take& t, InFlight&& s) {
         [](const drivers::Frame& a, const drivers::Frame& b) { return a.timestamp_ns < b.timestamp_ns; });
     shot.skew_ns = hi->timestamp_ns - lo->timestamp_ns;
   }
+  shot.readback = std::move(s.readback);
   shot.frames = std::move(s.frames);
   t.captured[static_cast<std::size_t>(shot.index)] = 1;
   spdlog::debug("sequencer: {} captured, trigger error {} us", shotName(shot.spec, shot.index),

@@ -45,6 +45,7 @@ std::string formatResult(const nlohmann::json& result);
 std::string formatRigInfo(const nlohmann::json& result);
 std::string formatRigStatus(const nlohmann::json& result);
 std::string formatDevices(const nlohmann::json& result);      // devices.list
+std::string formatProbe(const nlohmann::json& result);        // devices.probe
 std::string formatSessions(const nlohmann::json& result);     // session.list
 std::string formatQueue(const nlohmann::json& result);        // queue.list
 std::string formatTakeOutcome(const nlohmann::json& result);  // capture.wait

@@ -42,6 +42,11 @@ struct SequencerOptions {
   // SCHED_FIFO priority of the take thread, best effort (0: normal
   // scheduling). Without the privilege it runs normally and says so once.
   int realtime_priority = 20;
+  // Hardware-sequenced lights: the take's patterns are uploaded once as a
+  // table and the controller advances one entry per trigger pulse; after
+  // each pulse the live entry is read back and a mismatch fails the shot.
+  // Needs a light whose back end can sequence (Modbus with table registers).
+  bool light_table = false;
 };
 
 enum class TakeStatus { Complete, Failed, Aborted, Interrupted };
@@ -57,6 +62,10 @@ struct ShotCapture {
   TimeNs trigger_ns = 0;          // absolute, when it fired
   TimeNs take_start_ns = 0;
   TimeNs skew_ns = 0;             // max - min frame timestamp across cameras
+  // What the devices reported for this shot, for take.json: "light_entry"
+  // (hardware-sequenced lights), "exposure_edges" [{line, offset_us}] (a
+  // trigger that reads the cameras' exposure-active lines). Empty otherwise.
+  nlohmann::json readback = nlohmann::json::object();
   std::vector<drivers::Frame> frames;  // one per camera, in rig camera order
 };
 
