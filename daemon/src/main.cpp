@@ -19,6 +19,7 @@
 #include "polarig/protocol/server.h"
 #include "polarig/reconstruction/reconstruct.h"
 #include "polarig/sim/backends.h"
+#include "polarig/sim/stage/peers.h"
 #include "polarig/storage/session_store.h"
 
 namespace {
@@ -81,6 +82,10 @@ int main(int argc, char** argv) {
   Clock& clock = SteadyClock::instance();
   auto world = sim::registerBackends(registry, clock, cfg.leds, cfg.sim);
   daemon::registerHardwareBackends(registry);
+  // Simulated protocol peers (a Modbus controller on the World) come up
+  // before the devices that connect to them.
+  auto peers = sim::Peers::start(world, cfg.sim);
+  if (!peers) return fail("bad config: " + peers.error().message, 2);
   auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
   if (!rig) return fail("bad config: " + rig.error().message, 2);
 

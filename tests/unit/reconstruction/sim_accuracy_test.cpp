@@ -26,12 +26,15 @@ using simtest::Daemon;
 class SimAccuracy : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    dir_ = new fs::path(simtest::makeTempDir());
-    daemon_ = new Daemon(*dir_);
     // POLARIG_RECON_TEST_CONFIG: another rig config (e.g. the sim without
     // noise, to tell model bias from noise); default: the embedded sim rig.
     std::vector<std::string> extra;
     if (const char* cfg = std::getenv("POLARIG_RECON_TEST_CONFIG")) extra = {"--config", cfg};
+    startDaemon(extra);
+  }
+  static void startDaemon(const std::vector<std::string>& extra) {
+    dir_ = new fs::path(simtest::makeTempDir());
+    daemon_ = new Daemon(*dir_);
     daemon_->start(extra);
     Conn c(daemon_->socket());
     c.ok("session.open", {{"subject", "emily"}, {"operator", "test"}});
@@ -58,8 +61,10 @@ class SimAccuracy : public ::testing::Test {
   static constexpr double kTargetDeg = 1.0;
   static constexpr double kAlbedoCv = 0.02;  // met: this one is the target itself
 
-  static void score(const std::string& protocol, bool specular, Limits limit) {
+  // `take_out`: where the take landed, for further checks.
+  static void score(const std::string& protocol, bool specular, Limits limit, fs::path* take_out = nullptr) {
     const fs::path take = capture("acc-" + protocol, protocol);
+    if (take_out) *take_out = take;
     reconstruction::ReconOptions opt;
     // POLARIG_RECON_TEST_SMOOTH: a pre-filter sigma in pixels, to measure what
     // denoising buys (the targets are checked on the default, 0).
@@ -109,6 +114,31 @@ TEST_F(SimAccuracy, PolarizedGradient15) { score("polarized-gradient-15", true, 
 TEST_F(SimAccuracy, PolarizedGradient8) { score("polarized-gradient-8", true, {kTargetDeg, 1.6}); }
 // Measured 0.40 deg where all three lights reach (unfiltered 1.06).
 TEST_F(SimAccuracy, Lambertian3) { score("lambertian-3", false, {kTargetDeg, 0.0}); }
+
+// The same head through the real Modbus back ends: lights, polarizer and
+// strobe go over Modbus TCP to the simulated controller polarigd hosts on its
+// World (tests/sim/rig.modbus-stage.json, sim.peers), the light running the
+// take as a hardware-sequenced table. The maps must be as good as the sim
+// path's, and every stored shot must have read back its own table entry.
+class ModbusStageAccuracy : public SimAccuracy {
+ protected:
+  static void SetUpTestSuite() { startDaemon({"--config", POLARIG_MODBUS_STAGE_CONFIG}); }
+};
+
+TEST_F(ModbusStageAccuracy, SequencedTableTakeReconstructsAndReadsBackEveryEntry) {
+  fs::path take;
+  score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}, &take);
+  ASSERT_FALSE(take.empty());
+  const json manifest = simtest::readJson(take / "take.json");
+  int checked = 0;
+  for (const json& shot : manifest.at("shots")) {
+    if (shot.value("superseded", false)) continue;
+    ASSERT_TRUE(shot.contains("readback")) << shot.dump();
+    EXPECT_EQ(shot.at("readback").at("light_entry"), shot.at("index")) << shot.dump();
+    ++checked;
+  }
+  EXPECT_EQ(checked, 15);
+}
 
 }  // namespace
 }  // namespace polarig::recontest

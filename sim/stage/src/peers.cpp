@@ -1,0 +1,116 @@
+#include "polarig/sim/stage/peers.h"
+
+#include <string>
+
+#include <spdlog/spdlog.h>
+
+#ifdef POLARIG_HAVE_SIM_MODBUS
+#include "polarig/sim/modbus/server.h"
+#endif
+
+namespace polarig::sim {
+
+using nlohmann::json;
+
+struct Peers::Peer {
+  std::string kind;
+  std::string endpoint;
+#ifdef POLARIG_HAVE_SIM_MODBUS
+  std::unique_ptr<modbus::ControllerServer> modbus;
+#endif
+  json counters() const {
+#ifdef POLARIG_HAVE_SIM_MODBUS
+    if (modbus) return modbus->counters();
+#endif
+    return json::object();
+  }
+};
+
+Peers::~Peers() = default;
+
+namespace {
+
+Error peerError(const std::string& field, const std::string& message) {
+  return paramError("sim.peers." + field, "bad_config", "sim.peers." + field + ": " + message);
+}
+
+// A number in [lo, hi] or the default; errors name the field.
+Result<double> number(const json& o, const std::string& where, const char* key, double dflt, double lo, double hi) {
+  if (!o.contains(key)) return dflt;
+  const json& v = o.at(key);
+  if (!v.is_number() || v.get<double>() < lo || v.get<double>() > hi)
+    return peerError(where + "." + key, "must be a number in [" + std::to_string(lo) + ", " + std::to_string(hi) + "]");
+  return v.get<double>();
+}
+
+}  // namespace
+
+Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const json& sim_options) {
+  std::unique_ptr<Peers> peers(new Peers());
+  if (!sim_options.is_object() || !sim_options.contains("peers")) return peers;
+  const json& spec = sim_options.at("peers");
+  if (!spec.is_object()) return peerError("", "must be an object");
+  for (const auto& [key, value] : spec.items())
+    if (key != "modbus" && key != "gige") return peerError(key, "unknown peer kind (modbus, gige)");
+
+  if (spec.contains("modbus")) {
+    const json& list = spec.at("modbus");
+    if (!list.is_array()) return peerError("modbus", "must be a list");
+#ifndef POLARIG_HAVE_SIM_MODBUS
+    if (!list.empty()) return peerError("modbus", "this build has no simulated Modbus controller (libmodbus missing)");
+#else
+    for (std::size_t i = 0; i < list.size(); ++i) {
+      const std::string where = "modbus[" + std::to_string(i) + "]";
+      const json& o = list[i];
+      if (!o.is_object()) return peerError(where, "must be an object");
+      modbus::ServerOptions opt;
+      auto unit = number(o, where, "unit", 1, 1, 247);
+      auto settle = number(o, where, "settle_ms", 1, 0, 10'000);
+      auto sw = number(o, where, "switch_ms", 20, 0, 10'000);
+      auto adv = number(o, where, "advance_delay_ms", 20, 0, 6'000);
+      for (auto* r : {&unit, &settle, &sw, &adv})
+        if (!*r) return std::move(*r).error();
+      opt.unit = static_cast<int>(*unit);
+      opt.settle_ns = msToNs(*settle);
+      opt.switch_ns = msToNs(*sw);
+      opt.advance_delay_ns = msToNs(*adv);
+      const std::string transport = o.value("transport", std::string("tcp"));
+      Result<std::unique_ptr<modbus::ControllerServer>> server = peerError(where, "unreachable");
+      std::string endpoint;
+      if (transport == "tcp") {
+        const std::string address = o.value("address", std::string("127.0.0.1"));
+        auto port = number(o, where, "port", 1502, 0, 65535);
+        if (!port) return std::move(port).error();
+        server = modbus::ControllerServer::startTcp(world, address, static_cast<int>(*port), opt);
+        endpoint = "tcp://" + address + ":" + std::to_string(static_cast<int>(*port));
+      } else if (transport == "rtu") {
+        if (!o.contains("tty") || !o.at("tty").is_string()) return peerError(where + ".tty", "must name the tty");
+        auto baud = number(o, where, "baud", 115200, 1200, 4'000'000);
+        if (!baud) return std::move(baud).error();
+        endpoint = o.at("tty").get<std::string>();
+        server = modbus::ControllerServer::startRtu(world, endpoint, static_cast<int>(*baud), opt);
+      } else {
+        return peerError(where + ".transport", "must be \"tcp\" or \"rtu\"");
+      }
+      if (!server) return peerError(where, "cannot start: " + server.error().message);
+      auto peer = std::make_unique<Peer>();
+      peer->kind = "modbus";
+      peer->endpoint = endpoint;
+      peer->modbus = std::move(server).value();
+      spdlog::info("sim: Modbus controller (unit {}) serving {}", opt.unit, endpoint);
+      peers->peers_.push_back(std::move(peer));
+    }
+#endif
+  }
+  if (spec.contains("gige") && !(spec.at("gige").is_array() && spec.at("gige").empty()))
+    return peerError("gige", "simulated GigE Vision cameras are not hosted by polarigd yet");
+  return peers;
+}
+
+json Peers::describe() const {
+  json out = json::array();
+  for (const auto& p : peers_) out.push_back({{"kind", p->kind}, {"endpoint", p->endpoint}, {"counters", p->counters()}});
+  return out;
+}
+
+}  // namespace polarig::sim
