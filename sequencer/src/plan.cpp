@@ -10,6 +10,7 @@ Latencies latenciesOf(const drivers::Rig& rig) {
   Latencies lat;
   lat.light_settle_ns = rig.light().timing().latency_ns;
   lat.polarizer_switch_ns = rig.polarizer().timing().latency_ns;
+  lat.trigger_jitter_ns = rig.trigger().timing().latency_ns;
   for (const drivers::Camera* camera : rig.cameras()) {
     const drivers::CameraModel model = camera->model();
     lat.trigger_to_exposure_ns = std::max(lat.trigger_to_exposure_ns, model.trigger_to_exposure_ns);
@@ -24,7 +25,8 @@ StepTiming stepTiming(const Latencies& lat, const PlannedShot* previous, TimeNs 
   StepTiming step{};
   // The next setup may start once the previous exposure is over: the light
   // and polarizer change during the cameras' readout.
-  step.setup_ns = previous ? previous_trigger_ns + lat.trigger_to_exposure_ns + lat.exposure_ns
+  step.setup_ns = previous ? previous_trigger_ns + lat.trigger_jitter_ns + lat.trigger_to_exposure_ns +
+                                 lat.exposure_ns
                            : take_start_ns;
   TimeNs ready = step.setup_ns + lat.light_settle_ns;
   if (polarizer_moves) ready = std::max(ready, step.setup_ns + lat.polarizer_switch_ns);
@@ -33,8 +35,9 @@ StepTiming stepTiming(const Latencies& lat, const PlannedShot* previous, TimeNs 
   if (previous) {
     // A camera takes a pulse only once it has read out the previous frame:
     // that is trigger-to-exposure + exposure + readout after the last pulse.
-    step.trigger_ns = std::max(step.trigger_ns, previous_trigger_ns + lat.trigger_to_exposure_ns +
-                                                    lat.exposure_ns + lat.readout_ns);
+    // A late pulse (up to the jitter) makes the camera busy that much longer.
+    step.trigger_ns = std::max(step.trigger_ns, previous_trigger_ns + lat.trigger_jitter_ns +
+                                                    lat.trigger_to_exposure_ns + lat.exposure_ns + lat.readout_ns);
   }
   return step;
 }

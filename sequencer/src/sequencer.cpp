@@ -390,7 +390,8 @@ bool Sequencer::Impl::prepare(Take& t) {
     const drivers::CameraModel m = camera->model();
     CameraTiming ct;
     ct.camera = camera;
-    ct.window_ns = m.trigger_to_exposure_ns + m.exposure_ns + options.timestamp_tolerance_ns;
+    ct.window_ns = t.lat.trigger_jitter_ns + m.trigger_to_exposure_ns + m.exposure_ns +
+                   options.timestamp_tolerance_ns;
     ct.readout_ns = m.trigger_to_exposure_ns + m.exposure_ns + m.readout_ns;
     ct.timeout_ns = camera->timing().timeout_ns > 0 ? camera->timing().timeout_ns
                                                     : options.frame_timeout_ns;

@@ -1,6 +1,8 @@
 #include "polarig/sim/modbus/server.h"
 
 #include <poll.h>
+#include <pthread.h>
+#include <sched.h>
 #include <sys/eventfd.h>
 #include <sys/socket.h>
 #include <netinet/in.h>
@@ -8,6 +10,7 @@
 
 #include <algorithm>
 #include <cerrno>
+#include <cstring>
 #include <limits>
 
 #include <modbus/modbus.h>
@@ -278,6 +281,17 @@ int ControllerServer::accessAt(std::uint16_t a) const {
 }
 
 void ControllerServer::run() {
+  // A real controller answers on dedicated hardware; on a loaded 2-core host
+  // a normally scheduled thread can be several milliseconds late to a strobe,
+  // which moves the simulated exposure out of the shot's window. Best effort,
+  // like the sequencer's take thread.
+  if (opt_.realtime_priority > 0) {
+    sched_param param{};
+    param.sched_priority = opt_.realtime_priority;
+    if (const int rc = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param); rc != 0)
+      spdlog::info("sim modbus: controller thread without real-time priority ({}); strobe timing may jitter",
+                   std::strerror(rc));
+  }
   while (!stopping_) {
     {
       std::unique_lock<std::mutex> g(mutex_);

@@ -74,6 +74,11 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
       opt.settle_ns = msToNs(*settle);
       opt.switch_ns = msToNs(*sw);
       opt.advance_delay_ns = msToNs(*adv);
+      // The hosted controller stands in for dedicated hardware: as punctual
+      // as the take thread (sequencer realtime_priority 20).
+      auto prio = number(o, where, "realtime_priority", 20, 0, 99);
+      if (!prio) return std::move(prio).error();
+      opt.realtime_priority = static_cast<int>(*prio);
       const std::string transport = o.value("transport", std::string("tcp"));
       Result<std::unique_ptr<modbus::ControllerServer>> server = peerError(where, "unreachable");
       std::string endpoint;

@@ -23,6 +23,10 @@ struct Latencies {
   TimeNs trigger_to_exposure_ns = 0;
   TimeNs exposure_ns = 0;
   TimeNs readout_ns = 0;
+  // How late a pulse may reach the cameras after fire() returns (the
+  // trigger's latency_ms: 0 for GPIO-class lines, a few ms for a pulse sent
+  // as a Modbus write). Added to the shot spacing and the frame window.
+  TimeNs trigger_jitter_ns = 0;
 };
 
 Latencies latenciesOf(const drivers::Rig& rig);

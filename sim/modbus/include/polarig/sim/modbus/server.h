@@ -45,6 +45,7 @@ struct ServerOptions {
   TimeNs switch_ns = 20 * kMillisecond;         // polarizer travel
   TimeNs advance_delay_ns = 20 * kMillisecond;  // initial advance_delay register
   int max_connections = 8;                      // TCP; more are accepted and closed (counted)
+  int realtime_priority = 0;                    // >0: SCHED_FIFO for the server thread, best effort
 };
 
 class ControllerServer {
