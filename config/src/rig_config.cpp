@@ -381,6 +381,17 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     for (const auto& d : rig.devices) found = found || d.kind == kind;
     if (!found) top.fail("devices", "has no " + drivers::toString(kind));
   }
+  // A UVC camera has no trigger input: it learns pulse times only from the
+  // "v4l2_software" trigger (docs/backends/v4l2.md), so any other trigger
+  // would leave it delivering nothing.
+  const drivers::DeviceConfig* trigger = nullptr;
+  for (const auto& d : rig.devices)
+    if (d.kind == drivers::DeviceKind::Trigger) trigger = &d;
+  for (std::size_t i = 0; i < rig.devices.size(); ++i)
+    if (rig.devices[i].backend == "v4l2" && trigger && trigger->backend != "v4l2_software")
+      top.fail(indexed("devices", i) + ".backend",
+               "camera " + rig.devices[i].id + " is a v4l2 camera, which needs the trigger back end "
+               "\"v4l2_software\" (the rig's trigger " + trigger->id + " is \"" + trigger->backend + "\")");
   return rig;
 }
 

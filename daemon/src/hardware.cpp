@@ -49,7 +49,7 @@ std::vector<std::string> hardwareBackendsBuilt() {
   names.insert(names.end(), {"aravis", "aravis-software", "aravis-action"});
 #endif
 #ifdef POLARIG_HAVE_V4L2
-  names.push_back("v4l2");
+  names.insert(names.end(), {"v4l2", "v4l2_software"});
 #endif
 #ifdef POLARIG_HAVE_MODBUS
   names.push_back("modbus");

@@ -15,7 +15,7 @@
 namespace polarig::daemon {
 
 // Registers every hardware back end built in (aravis, aravis-software,
-// aravis-action, v4l2, modbus, gpio, gpio-lc, ftdi).
+// aravis-action, v4l2, v4l2_software, modbus, gpio, gpio-lc, ftdi).
 void registerHardwareBackends(drivers::BackendRegistry& registry);
 
 // The back ends built in, by name, for rig.info and the probe.
