@@ -620,10 +620,14 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
       spdlog::warn("[{}] polarizer not set to its safe state: {}", run->take_id, m.error().message);
   }
   // Ground truth and other attachments first, then the final manifest.
+  std::vector<drivers::Attachment> attachments;
   for (drivers::Camera* c : rig_.cameras())
-    for (const auto& a : c->takeAttachments())
-      if (auto as = run->recorder->addAttachment(a.relative_path, a.bytes); !as)
-        spdlog::error("[{}] attachment {} not written: {}", run->take_id, a.relative_path, as.error().message);
+    for (auto& a : c->takeAttachments()) attachments.push_back(std::move(a));
+  if (attachment_source_)
+    for (auto& a : attachment_source_()) attachments.push_back(std::move(a));
+  for (const auto& a : attachments)
+    if (auto as = run->recorder->addAttachment(a.relative_path, a.bytes); !as)
+      spdlog::error("[{}] attachment {} not written: {}", run->take_id, a.relative_path, as.error().message);
   json timing = {{"planned_duration_ms", nsToMs(outcome.plan.duration_ns)},
                  {"actual_duration_ms", nsToMs(outcome.ended_ns - outcome.started_ns)},
                  {"started_ns", outcome.started_ns}, {"ended_ns", outcome.ended_ns},

@@ -50,6 +50,10 @@ class CaptureService {
   // calls arriving meanwhile share the probe in progress.
   void devicesProbe(const json& params, Answer answer);
   using Prober = std::function<json()>;
+  // Files stored with every take beyond the cameras' own (the truth of
+  // simulated peers the daemon hosts).
+  using AttachmentSource = std::function<std::vector<drivers::Attachment>()>;
+  void setAttachmentSource(AttachmentSource source) { attachment_source_ = std::move(source); }
   void setProber(Prober prober) { prober_ = std::move(prober); }
 
   Result<json> sessionOpen(const json& params);
@@ -155,6 +159,7 @@ class CaptureService {
   std::function<std::uint64_t()> events_dropped_;
   ReconstructionWorker* recon_ = nullptr;
   Prober prober_;
+  AttachmentSource attachment_source_;
   std::vector<Answer> probe_waiters_;  // under mutex_; non-empty while a probe runs
   Worker probe_worker_;                // last member: stopped (joined) first
 };

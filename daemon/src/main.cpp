@@ -84,7 +84,7 @@ int main(int argc, char** argv) {
   daemon::registerHardwareBackends(registry);
   // Simulated protocol peers (a Modbus controller on the World) come up
   // before the devices that connect to them.
-  auto peers = sim::Peers::start(world, cfg.sim);
+  auto peers = sim::Peers::start(world, cfg.sim, cfg.devices);
   if (!peers) return fail("bad config: " + peers.error().message, 2);
   auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
   if (!rig) return fail("bad config: " + rig.error().message, 2);
@@ -116,6 +116,7 @@ int main(int argc, char** argv) {
                                    server.publish(type, std::move(fields));
                                  });
   service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
+  service.setAttachmentSource([&peers] { return peers.value()->takeAttachments(); });
   service.setProber([&cfg, &rig] { return daemon::probeHardware(cfg.devices, *rig.value()); });
   std::unique_ptr<daemon::ReconstructionWorker> recon;
   if (cfg.reconstruct_after_take) {

@@ -50,10 +50,17 @@ class Daemon {
   fs::path storage() const { return dir_ / "data"; }
   fs::path log() const { return dir_ / "polarigd.log"; }
 
+  // A command polarigd runs under (e.g. unshare into a network namespace):
+  // the launcher gets polarigd's path and arguments after its own.
+  void setLauncher(std::vector<std::string> launcher) { launcher_ = std::move(launcher); }
+
   // Starts polarigd; returns once its socket answers (or fails the test).
   void start(const std::vector<std::string>& extra = {}) {
-    std::vector<std::string> args = {POLARIGD_BINARY, "--socket", socket().string(), "--storage",
-                                     storage().string(), "--log-level", "debug"};
+    std::vector<std::string> args = launcher_;
+    for (const std::string& a : {std::string(POLARIGD_BINARY), std::string("--socket"), socket().string(),
+                                 std::string("--storage"), storage().string(), std::string("--log-level"),
+                                 std::string("debug")})
+      args.push_back(a);
     args.insert(args.end(), extra.begin(), extra.end());
     pid_ = spawn(args, log());
     for (int i = 0; i < 400; ++i) {
@@ -113,6 +120,7 @@ class Daemon {
   }
 
  private:
+  std::vector<std::string> launcher_;
   fs::path dir_;
   pid_t pid_ = -1;
   int exit_status_ = 0;

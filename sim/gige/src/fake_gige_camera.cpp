@@ -275,6 +275,8 @@ std::string FakeGigeCamera::deviceId() const { return "Aravis-Fake-" + impl_->op
 drivers::CameraModel FakeGigeCamera::model() const { return impl_->model; }
 Status FakeGigeCamera::prepareTake(const drivers::TakeContext& ctx) { return impl_->sim->prepareTake(ctx); }
 
+std::vector<drivers::Attachment> FakeGigeCamera::takeAttachments() { return impl_->sim->takeAttachments(); }
+
 nlohmann::json FakeGigeCamera::counters() const {
   nlohmann::json j = impl_->counters.toJson();
   const nlohmann::json sim = impl_->sim->counters();  // items() of a temporary would dangle

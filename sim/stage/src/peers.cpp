@@ -7,6 +7,9 @@
 #ifdef POLARIG_HAVE_SIM_MODBUS
 #include "polarig/sim/modbus/server.h"
 #endif
+#ifdef POLARIG_HAVE_SIM_GIGE
+#include "polarig/sim/gige/fake_gige_camera.h"
+#endif
 
 namespace polarig::sim {
 
@@ -18,9 +21,15 @@ struct Peers::Peer {
 #ifdef POLARIG_HAVE_SIM_MODBUS
   std::unique_ptr<modbus::ControllerServer> modbus;
 #endif
+#ifdef POLARIG_HAVE_SIM_GIGE
+  std::unique_ptr<gige::FakeGigeCamera> camera;
+#endif
   json counters() const {
 #ifdef POLARIG_HAVE_SIM_MODBUS
     if (modbus) return modbus->counters();
+#endif
+#ifdef POLARIG_HAVE_SIM_GIGE
+    if (camera) return camera->counters();
 #endif
     return json::object();
   }
@@ -45,7 +54,8 @@ Result<double> number(const json& o, const std::string& where, const char* key, 
 
 }  // namespace
 
-Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const json& sim_options) {
+Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const json& sim_options,
+                                            [[maybe_unused]] const std::vector<drivers::DeviceConfig>& devices) {
   std::unique_ptr<Peers> peers(new Peers());
   if (!sim_options.is_object() || !sim_options.contains("peers")) return peers;
   const json& spec = sim_options.at("peers");
@@ -107,9 +117,56 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
     }
 #endif
   }
-  if (spec.contains("gige") && !(spec.at("gige").is_array() && spec.at("gige").empty()))
-    return peerError("gige", "simulated GigE Vision cameras are not hosted by polarigd yet");
+  if (spec.contains("gige")) {
+    const json& list = spec.at("gige");
+    if (!list.is_array()) return peerError("gige", "must be a list");
+#ifndef POLARIG_HAVE_SIM_GIGE
+    if (!list.empty()) return peerError("gige", "this build has no simulated GigE Vision camera (Aravis missing)");
+#else
+    for (std::size_t i = 0; i < list.size(); ++i) {
+      const std::string where = "gige[" + std::to_string(i) + "]";
+      const json& o = list[i];
+      if (!o.is_object()) return peerError(where, "must be an object");
+      for (const auto& [key, v] : o.items())
+        if (key != "device" && key != "address" && key != "serial" && key != "params")
+          return peerError(where + "." + key, "unknown field (device, address, serial, params)");
+      if (!o.contains("device") || !o.at("device").is_string())
+        return peerError(where + ".device", "must name the rig config camera whose calibration it renders");
+      const std::string id = o.at("device").get<std::string>();
+      const drivers::DeviceConfig* dev = nullptr;
+      for (const auto& d : devices)
+        if (d.id == id && d.kind == drivers::DeviceKind::Camera) dev = &d;
+      if (!dev) return peerError(where + ".device", "no camera \"" + id + "\" in the rig config");
+      gige::FakeGigeOptions opt;
+      opt.address = o.value("address", std::string("127.0.0.1"));
+      opt.serial = o.value("serial", "SIM-" + id);
+      opt.camera = *dev;
+      opt.camera.id = id;  // its truth goes to truth/<device>/
+      opt.camera.backend = "sim";
+      opt.camera.params = o.value("params", json::object());
+      opt.camera.where = "sim.peers." + where;
+      auto cam = gige::FakeGigeCamera::create(world, opt);
+      if (!cam) return peerError(where, "cannot start: " + cam.error().message);
+      auto peer = std::make_unique<Peer>();
+      peer->kind = "gige";
+      peer->endpoint = opt.address + " (" + cam.value()->deviceId() + ")";
+      peer->camera = std::move(cam).value();
+      spdlog::info("sim: GigE Vision camera {} for {} on {}", peer->camera->deviceId(), id, opt.address);
+      peers->peers_.push_back(std::move(peer));
+    }
+#endif
+  }
   return peers;
+}
+
+std::vector<drivers::Attachment> Peers::takeAttachments() {
+  std::vector<drivers::Attachment> out;
+#ifdef POLARIG_HAVE_SIM_GIGE
+  for (auto& p : peers_)
+    if (p->camera)
+      for (auto& a : p->camera->takeAttachments()) out.push_back(std::move(a));
+#endif
+  return out;
 }
 
 json Peers::describe() const {

@@ -10,7 +10,8 @@ add_executable(reconstruction_sim_tests sim_accuracy_test.cpp)
 target_link_libraries(reconstruction_sim_tests PRIVATE polarig_reconstruction polarig_client opencv_core
   opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main polarig_warnings)
 target_compile_definitions(reconstruction_sim_tests PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>"
-  POLARIG_MODBUS_STAGE_CONFIG="${PROJECT_SOURCE_DIR}/tests/sim/rig.modbus-stage.json")
+  POLARIG_MODBUS_STAGE_CONFIG="${PROJECT_SOURCE_DIR}/tests/sim/rig.modbus-stage.json"
+  POLARIG_PROTOCOL_STAGE_CONFIG="${PROJECT_SOURCE_DIR}/tests/sim/rig.protocol-stage.json")
 add_dependencies(reconstruction_sim_tests polarigd)
 gtest_discover_tests(reconstruction_sim_tests DISCOVERY_TIMEOUT 60
   PROPERTIES LABELS "sim" TIMEOUT 300 RUN_SERIAL TRUE)

@@ -32,9 +32,10 @@ class SimAccuracy : public ::testing::Test {
     if (const char* cfg = std::getenv("POLARIG_RECON_TEST_CONFIG")) extra = {"--config", cfg};
     startDaemon(extra);
   }
-  static void startDaemon(const std::vector<std::string>& extra) {
+  static void startDaemon(const std::vector<std::string>& extra, std::vector<std::string> launcher = {}) {
     dir_ = new fs::path(simtest::makeTempDir());
     daemon_ = new Daemon(*dir_);
+    daemon_->setLauncher(std::move(launcher));
     daemon_->start(extra);
     Conn c(daemon_->socket());
     c.ok("session.open", {{"subject", "emily"}, {"operator", "test"}});
@@ -138,6 +139,43 @@ TEST_F(ModbusStageAccuracy, SequencedTableTakeReconstructsAndReadsBackEveryEntry
     ++checked;
   }
   EXPECT_EQ(checked, 15);
+}
+
+// Every device through a real protocol: the stereo pair through Aravis over
+// GigE Vision (line trigger) from simulated GigE Vision cameras, lights,
+// polarizer and strobe over Modbus TCP, all hosted by polarigd on its World
+// (tests/sim/rig.protocol-stage.json). The cameras need 127.0.0.2 and .3,
+// which the host's lo does not carry: polarigd runs in a network namespace of
+// its own (its socket is a file, reachable from here).
+class ProtocolStageAccuracy : public SimAccuracy {
+ protected:
+  static bool namespaceAllowed() { return std::system("/usr/bin/unshare -n true >/dev/null 2>&1") == 0; }
+  static void SetUpTestSuite() {
+    if (!namespaceAllowed()) return;
+    startDaemon({"--config", POLARIG_PROTOCOL_STAGE_CONFIG},
+                {"/usr/bin/unshare", "-n", "--", "/bin/sh", "-c",
+                 "ip link set lo up && ip addr add 127.0.0.2/8 dev lo && ip addr add 127.0.0.3/8 dev lo && "
+                 "exec \"$0\" \"$@\""});
+  }
+  static void TearDownTestSuite() {
+    if (daemon_) SimAccuracy::TearDownTestSuite();
+    daemon_ = nullptr;
+  }
+  void SetUp() override {
+    if (!daemon_) GTEST_SKIP() << "no network namespace here (unshare -n refused): needs CAP_SYS_ADMIN";
+  }
+};
+
+TEST_F(ProtocolStageAccuracy, GigeAndModbusTakeReconstructsLikeTheSimPath) {
+  fs::path take;
+  score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}, &take);
+  ASSERT_FALSE(take.empty());
+  const json manifest = simtest::readJson(take / "take.json");
+  for (const json& cam : manifest.at("cameras")) EXPECT_EQ(cam.value("backend", std::string("aravis")), "aravis");
+  for (const json& shot : manifest.at("shots")) {
+    if (shot.value("superseded", false)) continue;
+    EXPECT_EQ(shot.at("readback").at("light_entry"), shot.at("index"));
+  }
 }
 
 }  // namespace

@@ -52,6 +52,9 @@ class FakeGigeCamera {
   drivers::CameraModel model() const;
   // Precomputes the sim's shading for a take's patterns (optional).
   Status prepareTake(const drivers::TakeContext& ctx);
+  // The sim camera's ground truth (truth/<camera id>/...), as a sim camera
+  // attaches it to a take.
+  std::vector<drivers::Attachment> takeAttachments();
 
   // rendered, emitted, frames_dropped_queue_full, frames_not_streaming,
   // frames_emit_timeout, frames_unrendered, frames_size_mismatch, gvcp_wakes,
