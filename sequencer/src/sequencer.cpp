@@ -110,6 +110,7 @@ struct Sequencer::Impl {
     std::vector<char> captured;    // per protocol index
     std::vector<double> trigger_error_us;
     bool light_table = false;      // the light runs the take's table
+    std::vector<std::size_t> table_entry;    // protocol index -> table entry (plan order)
     std::optional<std::size_t> armed_entry;  // what the next pulse shows; nullopt: unknown
     std::vector<std::string> exposure_inputs;  // the trigger's exposure-active lines
   };
@@ -435,7 +436,9 @@ bool Sequencer::Impl::prepare(Take& t) {
   return true;
 }
 
-// Uploads the take's patterns, in protocol order, as the controller's table.
+// Uploads the take's patterns as the controller's table, in the order the
+// plan shoots them, so that the controller's own advance after each pulse
+// shows the next planned shot (re-shoots and re-plans re-arm the entry).
 bool Sequencer::Impl::prepareLightTable(Take& t) {
   t.light_table = false;
   t.armed_entry.reset();
@@ -448,7 +451,11 @@ bool Sequencer::Impl::prepareLightTable(Take& t) {
     return false;
   }
   std::vector<Pattern> table;
-  for (const ShotSpec& spec : t.request.protocol.shots) table.push_back(spec.pattern);
+  t.table_entry.assign(t.request.protocol.shots.size(), 0);
+  for (const PlannedShot& shot : t.plan.shots) {
+    t.table_entry[static_cast<std::size_t>(shot.index)] = table.size();
+    table.push_back(shot.spec.pattern);
+  }
   if (Status st = light.uploadTable(table); !st) {
     t.failure = fromDevice(light, std::move(st).error());
     return false;
@@ -468,12 +475,13 @@ std::optional<Error> Sequencer::Impl::readBack(Take& t, InFlight& s) {
     t.armed_entry.reset();
     if (!live) return fromDevice(light, std::move(live).error());
     s.readback["light_entry"] = *live;
-    const std::size_t entries = t.request.protocol.shots.size();
+    const std::size_t entries = t.table_entry.size();
     t.armed_entry = (*live + 1) % entries;  // the controller advances after each pulse
-    if (*live != static_cast<std::size_t>(index))
+    const std::size_t want = t.table_entry[static_cast<std::size_t>(index)];
+    if (*live != want)
       return deviceError(light.id(), "light_mismatch",
                          "Light " + light.id() + " showed table entry " + std::to_string(*live) + " for " +
-                             shotName(s.work.shot.spec, index) + " (entry " + std::to_string(index) + ").");
+                             shotName(s.work.shot.spec, index) + " (entry " + std::to_string(want) + ").");
   }
   if (!t.exposure_inputs.empty()) {
     drivers::TriggerOutput& trigger = rig.trigger();
@@ -505,11 +513,12 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   drivers::Light& light = rig.light();
   // A sequenced light already shows this shot's entry unless the previous
   // pulse went wrong or this is a re-shoot: then it is re-armed.
-  const bool light_ready = t.light_table && t.armed_entry == static_cast<std::size_t>(w.shot.index);
+  const std::size_t entry = t.light_table ? t.table_entry[static_cast<std::size_t>(w.shot.index)] : 0;
+  const bool light_ready = t.light_table && t.armed_entry == entry;
   Status st = light_ready       ? Status{}
-              : t.light_table ? light.selectEntry(static_cast<std::size_t>(w.shot.index))
+              : t.light_table ? light.selectEntry(entry)
                               : light.setPattern(spec.pattern);
-  if (t.light_table && !light_ready && st) t.armed_entry = static_cast<std::size_t>(w.shot.index);
+  if (t.light_table && !light_ready && st) t.armed_entry = entry;
   if (!st) {
     shotFailed(t, w, fromDevice(light, std::move(st).error()),
                light.state() != drivers::DeviceState::Disconnected);
@@ -591,7 +600,8 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   s.collect_deadline_ns = last_deadline;
   if (std::optional<Error> e = readBack(t, s)) {
     s.error = std::move(*e);  // reported when the shot is collected, its frames discarded
-    s.retryable = true;
+    s.retryable = rig.light().state() != drivers::DeviceState::Disconnected &&
+                  rig.trigger().state() != drivers::DeviceState::Disconnected;
   }
   t.inflight.push_back(std::move(s));
   return Shoot::Fired;

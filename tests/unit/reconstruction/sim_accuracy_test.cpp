@@ -131,6 +131,8 @@ TEST_F(ModbusStageAccuracy, SequencedTableTakeReconstructsAndReadsBackEveryEntry
   score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}, &take);
   ASSERT_FALSE(take.empty());
   const json manifest = simtest::readJson(take / "take.json");
+  // The table is in plan order, which is protocol order here (the polarizer
+  // starts crossed, like the protocol's first shots).
   int checked = 0;
   for (const json& shot : manifest.at("shots")) {
     if (shot.value("superseded", false)) continue;

@@ -18,6 +18,7 @@ using test::CameraScript;
 using test::RecordingObserver;
 using test::StubTimings;
 using test::StubWorld;
+using json = nlohmann::json;
 
 class SequencerTest : public ::testing::Test {
  protected:
@@ -115,6 +116,72 @@ TEST_F(SequencerTest, NextTakeStartsWhereThePolarizerIs) {
   EXPECT_EQ(out.plan.start_state, Polarization::Parallel);
   EXPECT_EQ(second.captured().front().index, 8);
   EXPECT_EQ(world_.moves().size(), 2u);  // one switch per take
+}
+
+// sequencer.light_table: the table is uploaded in plan order, so a take that
+// starts in parallel (after one that ended there) still needs no re-arming,
+// and every stored shot read back the entry it was planned at.
+TEST_F(SequencerTest, LightTableFollowsThePlanAndReadsBackEveryEntry) {
+  world_.makeLightSequencing();
+  SequencerOptions o;
+  o.light_table = true;
+  build({}, o);
+  ASSERT_EQ(runTake().status, TakeStatus::Complete);
+  RecordingObserver second;
+  TakeRequest r;
+  r.take_id = "002-test";
+  r.protocol = test::polarizedGradient15();
+  ASSERT_TRUE(seq_->startTake(std::move(r), &second));
+  ASSERT_TRUE(second.waitEnded());
+  const TakeOutcome out = *second.outcome();
+  ASSERT_EQ(out.status, TakeStatus::Complete);
+  ASSERT_EQ(out.plan.start_state, Polarization::Parallel);
+  const auto captured = second.captured();  // a copy: keep it alive
+  ASSERT_EQ(captured.size(), 15u);
+  for (std::size_t k = 0; k < captured.size(); ++k) {
+    const auto& c = captured[k];
+    EXPECT_EQ(c.readback.value("light_entry", json(-1)), json(k)) << "shot " << c.index << ": " << c.readback.dump();
+    EXPECT_EQ(c.index, out.plan.shots[k].index);
+  }
+  EXPECT_EQ(world_.tableSelects(), 0);
+  EXPECT_EQ(world_.liveEntries().size(), 30u);
+}
+
+// A controller that misses an advance shows the wrong entry: that shot fails
+// (light_mismatch), is re-shot after re-arming, and the take completes.
+TEST_F(SequencerTest, LightTableMismatchFailsTheShotAndReArms) {
+  world_.makeLightSequencing();
+  SequencerOptions o;
+  o.light_table = true;
+  build({}, o);
+  ASSERT_TRUE(startTake());
+  world_.skipLightAdvances(1);  // the first pulse does not advance
+  ASSERT_TRUE(obs_.waitEnded());
+  const TakeOutcome out = *obs_.outcome();
+  EXPECT_EQ(out.status, TakeStatus::Complete);
+  EXPECT_GE(out.shots_retaken, 1);
+  ASSERT_FALSE(obs_.failed().empty());
+  EXPECT_EQ(obs_.failed().front().error.reason, "light_mismatch");
+  EXPECT_GE(world_.tableSelects(), 1);
+  const auto captured = obs_.captured();
+  ASSERT_EQ(captured.size(), 15u);
+  for (const auto& c : captured) {
+    const int want = c.index;  // plan order = protocol order from crossed
+    EXPECT_EQ(c.readback.value("light_entry", json(-1)), json(want)) << c.readback.dump();
+  }
+  EXPECT_EQ(rig_->light().state(), drivers::DeviceState::Ok);
+}
+
+TEST_F(SequencerTest, LightTableNeedsALightThatCanSequence) {
+  SequencerOptions o;
+  o.light_table = true;
+  build({}, o);
+  const TakeOutcome out = runTake();
+  EXPECT_EQ(out.status, TakeStatus::Failed);
+  ASSERT_TRUE(out.error);
+  EXPECT_EQ(out.error->reason, "unsupported");
+  EXPECT_NE(out.error->message.find("light0"), std::string::npos) << out.error->message;
+  EXPECT_EQ(rig_->light().state(), drivers::DeviceState::Ok);  // a wrong request, not a fault
 }
 
 TEST_F(SequencerTest, BusyWhileATakeRuns) {

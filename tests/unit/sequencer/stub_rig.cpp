@@ -99,6 +99,12 @@ class StubLight final : public drivers::LightBackend {
     return {};
   }
   bool disconnected() const override { return world_.lightDisconnected(); }
+  bool canSequence() const override { return world_.lightSequencing(); }
+  Status uploadTable(const std::vector<std::vector<float>>& table) override {
+    return world_.uploadTable(table.size());
+  }
+  Status selectEntry(std::size_t entry) override { return world_.selectEntry(entry); }
+  Result<std::size_t> liveEntry() override { return world_.liveEntry(); }
 
  private:
   StubWorld& world_;
@@ -213,6 +219,14 @@ TimeNs StubWorld::fire() {
     number = static_cast<int>(triggers_.size());
     triggers_.push_back(t);
     cams = cameras_;
+    if (table_size_ > 0) {
+      live_ = armed_;
+      live_log_.push_back(armed_);
+      if (skip_advances_ > 0)
+        --skip_advances_;
+      else
+        armed_ = (armed_ + 1) % table_size_;
+    }
   }
   for (StubCamera* c : cams) c->expose(t, number);
   return t;
@@ -244,8 +258,49 @@ CameraScript StubWorld::takeScript(const std::string& id, int trigger_number) {
   return now;
 }
 
+void StubWorld::makeLightSequencing() {
+  std::lock_guard lock(mutex_);
+  sequencing_ = true;
+}
+void StubWorld::skipLightAdvances(int count) {
+  std::lock_guard lock(mutex_);
+  skip_advances_ = count;
+}
+bool StubWorld::lightSequencing() const {
+  std::lock_guard lock(mutex_);
+  return sequencing_;
+}
+Status StubWorld::uploadTable(std::size_t entries) {
+  std::lock_guard lock(mutex_);
+  table_size_ = entries;
+  armed_ = 0;
+  live_.reset();
+  return {};
+}
+Status StubWorld::selectEntry(std::size_t entry) {
+  std::lock_guard lock(mutex_);
+  if (entry >= table_size_) return paramError("entry", "out_of_range", "no table entry " + std::to_string(entry));
+  armed_ = entry;
+  ++selects_;
+  return {};
+}
+Result<std::size_t> StubWorld::liveEntry() const {
+  std::lock_guard lock(mutex_);
+  if (!live_) return deviceError("light0", "no_pulse", "no pulse since the table was loaded");
+  return *live_;
+}
+std::vector<std::size_t> StubWorld::liveEntries() const {
+  std::lock_guard lock(mutex_);
+  return live_log_;
+}
+int StubWorld::tableSelects() const {
+  std::lock_guard lock(mutex_);
+  return selects_;
+}
+
 Status StubWorld::setPattern(const std::string& id, const Pattern& p) {
   std::lock_guard lock(mutex_);
+  table_size_ = 0;  // a direct pattern leaves sequenced mode, as a real controller does
   const int call = light_calls_++;
   if (light_disconnected_ || call == light_disconnect_at_) {
     light_disconnected_ = true;
@@ -378,6 +433,7 @@ void RecordingObserver::onShotCaptured(sequencer::ShotCapture&& shot) {
   c.planned_offset_ns = shot.planned_offset_ns;
   c.take_start_ns = shot.take_start_ns;
   c.skew_ns = shot.skew_ns;
+  c.readback = shot.readback;
   std::size_t count = 0;
   {
     std::lock_guard lock(mutex_);

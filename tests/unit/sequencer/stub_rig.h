@@ -54,6 +54,10 @@ class StubWorld {
   void disconnectLightAt(int call);     // setPattern call number `call` (0-based) loses the link
   void setPolarizerStuck(bool stuck);   // a move never reports in position
   void failTrigger(int count);
+  // The stub light as a hardware-sequenced controller: it holds a table and
+  // each pulse shows the armed entry, then arms the next (wrapping).
+  void makeLightSequencing();
+  void skipLightAdvances(int count);  // the next `count` pulses do not advance
 
   // What happened.
   std::vector<Pattern> lightHistory() const;
@@ -61,8 +65,14 @@ class StubWorld {
   std::vector<TimeNs> triggers() const;
   std::vector<Polarization> moves() const;
   int prepared() const;
+  std::vector<std::size_t> liveEntries() const;  // per pulse, while a table is loaded
+  int tableSelects() const;
 
   // Called by the stub back ends.
+  bool lightSequencing() const;
+  Status uploadTable(std::size_t entries);
+  Status selectEntry(std::size_t entry);
+  Result<std::size_t> liveEntry() const;
   void registerCamera(StubCamera* c);
   TimeNs fire();
   Status setPattern(const std::string& id, const Pattern& p);
@@ -89,6 +99,11 @@ class StubWorld {
   std::vector<TimeNs> triggers_;
   int trigger_fail_ = 0;
   int prepared_ = 0;
+  bool sequencing_ = false;
+  std::size_t table_size_ = 0, armed_ = 0;
+  std::optional<std::size_t> live_;
+  std::vector<std::size_t> live_log_;
+  int skip_advances_ = 0, selects_ = 0;
 };
 
 // The rig of stub devices: cam0..camN-1, light0, pol0, trig0, all opened.
@@ -110,6 +125,7 @@ class RecordingObserver : public sequencer::TakeObserver {
     TimeNs planned_offset_ns = 0;
     TimeNs take_start_ns = 0;
     TimeNs skew_ns = 0;
+    nlohmann::json readback;
   };
   struct Failed {
     int index = 0;
