@@ -71,6 +71,7 @@ json discoverAravis() {
   json gige = json::array(), u3v = json::array();
 #ifdef POLARIG_HAVE_ARAVIS
   auto str = [](const char* s) { return std::string(s ? s : ""); };
+  std::lock_guard<std::mutex> discovery(drivers::aravisDiscoveryMutex());
   arv_update_device_list();
   for (unsigned i = 0; i < arv_get_n_devices(); ++i) {
     const std::string protocol = str(arv_get_device_protocol(i));
@@ -199,6 +200,13 @@ json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const dri
       const std::string state = e.value("state", "");
       e["found"] = d.backend == "sim" || state == "ok" || state == "fault";
       if (!e["found"].get<bool>()) e["problem"] = "unit not answering (device " + state + ")";
+    }
+    // A device polarigd has open and working answers, whether or not
+    // discovery saw it (GigE discovery does not reach every interface).
+    if (!e.value("found", false) && e.value("state", "") == "ok") {
+      e["found"] = true;
+      e["note"] = "answering (open in polarigd); not seen by discovery: " + e.value("problem", std::string());
+      e.erase("problem");
     }
     if (e.contains("matched") && e["matched"].contains("id")) matched_cameras.insert(e["matched"]["id"]);
     if (!e.value("found", false))

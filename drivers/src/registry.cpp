@@ -4,6 +4,22 @@
 
 namespace polarig::drivers {
 
+Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known) {
+  if (!c.params.is_object()) return {};
+  for (const auto& [key, value] : c.params.items()) {
+    bool ok = false;
+    for (const char* k : known) ok = ok || key == k;
+    if (!ok) {
+      std::string list;
+      for (const char* k : known) list += (list.empty() ? "" : ", ") + std::string(k);
+      return paramError(c.where + ".params." + key, "unknown_field",
+                        c.where + ".params." + key + ": unknown parameter for backend \"" + c.backend +
+                            "\" (known: " + list + ")");
+    }
+  }
+  return {};
+}
+
 std::vector<std::string> BackendRegistry::names(DeviceKind kind) const {
   std::vector<std::string> out;
   auto collect = [&](const auto& m) {

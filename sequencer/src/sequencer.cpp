@@ -583,6 +583,9 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   drivers::TriggerOutput& trigger = rig.trigger();
   Result<TimeNs> fired = trigger.fire();
   if (!fired) {
+    // A pulse may have gone out even so (a strobe whose answer was lost):
+    // what a sequenced light shows next is unknown until re-armed.
+    t.armed_entry.reset();
     shotFailed(t, w, fromDevice(trigger, std::move(fired).error()),
                trigger.state() != drivers::DeviceState::Disconnected);
     return Shoot::Failed;

@@ -348,6 +348,21 @@ TEST_F(CaptureTest, LockGuardsMutatingMethodsOnly) {
   other.ok("session.close");
 }
 
+// devices.probe on the simulated rig: every device expected is there (sim),
+// nothing differs, and each hardware kind has its (here empty) list.
+TEST_F(CaptureTest, DevicesProbeComparesTheRigWithWhatAnswers) {
+  Conn c(daemon_->socket());
+  const json p = c.ok("devices.probe", json::object(), 20000);
+  for (const char* kind : {"gige", "usb3vision", "v4l2", "gpio", "ftdi"})
+    EXPECT_TRUE(p.at("found").at(kind).is_array()) << kind;
+  ASSERT_EQ(p.at("expected").size(), 5u) << p.dump();
+  for (const json& d : p.at("expected")) EXPECT_TRUE(d.at("found").get<bool>()) << d.dump();
+  EXPECT_TRUE(p.at("differences").empty()) << p.dump();
+  EXPECT_FALSE(p.at("backends_built").empty());
+  const auto bad = c.call("devices.probe", {{"deep", true}});
+  EXPECT_EQ(bad.error.code, -32602);
+}
+
 TEST_F(CaptureTest, DevicesListAndManualControl) {
   Conn c(daemon_->socket());
   const json d = c.ok("devices.list");

@@ -90,6 +90,11 @@ class ActionTrigger final : public TriggerBackend {
 
 namespace polarig::drivers {
 
+std::mutex& aravisDiscoveryMutex() {
+  static std::mutex m;
+  return m;
+}
+
 void registerAravisBackends(BackendRegistry& registry) {
   using namespace aravis;
   registry.addCamera("aravis", [](const DeviceConfig& c) -> Result<std::unique_ptr<CameraBackend>> {

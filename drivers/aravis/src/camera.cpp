@@ -1,6 +1,8 @@
 // The "aravis" camera back end (see docs/backends/aravis.md).
 #include "polarig/drivers/aravis/camera.h"
 
+#include "polarig/drivers/aravis/backends.h"
+
 #include <time.h>
 
 #include <algorithm>
@@ -146,6 +148,7 @@ struct AravisCamera::Impl {
 
   Result<std::string> resolveDevice() const {
     if (!params.device.empty()) return params.device;
+    std::lock_guard<std::mutex> discovery(aravisDiscoveryMutex());
     arv_update_device_list();
     const unsigned n = arv_get_n_devices();
     for (unsigned i = 0; i < n; ++i) {
@@ -170,7 +173,10 @@ struct AravisCamera::Impl {
                              std::to_string(params.probe_retries) + " reads, " +
                              std::to_string(params.probe_timeout_ms) + " ms each)");
     GErr err;
-    camera = GRef<ArvCamera>(arv_camera_new(name.value().c_str(), err.out()));
+    {
+      std::lock_guard<std::mutex> discovery(aravisDiscoveryMutex());
+      camera = GRef<ArvCamera>(arv_camera_new(name.value().c_str(), err.out()));
+    }
     if (!camera || err.failed()) {
       camera.reset();
       return deviceError(id, "disconnected",
@@ -253,13 +259,17 @@ struct AravisCamera::Impl {
     arv_camera_set_exposure_time(cam, params.exposure_us, err.out());
     if (err.failed()) return featureError(err, "ExposureTime", "exposure_ms");
     if (params.has_gain) {
-      if (!arv_camera_is_gain_available(cam, err.out()))
+      const bool has_gain = arv_camera_is_gain_available(cam, err.out());
+      if (err.failed()) return featureError(err, "Gain", "gain");  // the link, not the feature
+      if (!has_gain)
         return paramError(params.where + ".params.gain", "not_supported", id + ": params.gain given but the camera has no gain feature");
       arv_camera_set_gain(cam, params.gain, err.out());
       if (err.failed()) return featureError(err, "Gain", "gain");
     }
     if (params.has_black_level) {
-      if (!arv_camera_is_black_level_available(cam, err.out()))
+      const bool has_black = arv_camera_is_black_level_available(cam, err.out());
+      if (err.failed()) return featureError(err, "BlackLevel", "black_level");
+      if (!has_black)
         return paramError(params.where + ".params.black_level", "not_supported",
                           id + ": params.black_level given but the camera has no BlackLevel feature");
       arv_camera_set_black_level(cam, params.black_level, err.out());
@@ -705,7 +715,11 @@ Status AravisCamera::recover() {
   m.stopWatchdog();
   // Still gone: say so at once, leaving the old handles alone (tearing down
   // a GigE device whose peer is gone costs Aravis seconds of GVCP retries).
-  if (m.probe_link.hasTarget() && !m.probe_link.alive(m.params.probe_timeout_ms, m.params.probe_retries)) {
+  // Only for a camera configured by address: one found by serial or id may
+  // come back at another address, which only a new resolve finds.
+  const bool by_address = !m.params.device.empty() && m.probe_link.target() == m.params.device;
+  if (by_address && m.probe_link.hasTarget() &&
+      !m.probe_link.alive(m.params.probe_timeout_ms, m.params.probe_retries)) {
     m.startWatchdog();
     m.lost = true;
     return deviceError(m.id, "disconnected",

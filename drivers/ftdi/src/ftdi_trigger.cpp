@@ -303,6 +303,10 @@ Result<std::unique_ptr<TriggerBackend>> makeFtdiTrigger(const DeviceConfig& c,
                                                         std::shared_ptr<UsbBus> bus) {
   if (!c.params.is_object())
     return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
+  if (Status st = checkKnownParams(c, {"vid", "pid", "serial", "interface", "line", "active_low", "pulse_width_us",
+                                       "usb_timeout_ms", "bitbang_rate_factor", "max_byte_rate_hz"});
+      !st)
+    return std::move(st).error();
   const nlohmann::json& p = c.params;
   auto field = [&](const std::string& k) { return c.where + ".params." + k; };
   Settings s;

@@ -206,6 +206,10 @@ Result<std::unique_ptr<PolarizerBackend>> makeGpioLcPolarizer(const DeviceConfig
                                                               std::shared_ptr<GpioLines> lines) {
   if (!c.params.is_object())
     return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
+  if (Status st = checkKnownParams(c, {"chip", "line", "cross_level", "switch_ms", "active_low", "complement_line",
+                                       "enable_line"});
+      !st)
+    return std::move(st).error();
   Params p(c);
   auto chip = p.string("chip", std::nullopt);
   if (!chip) return std::move(chip).error();

@@ -173,7 +173,9 @@ class ModbusLight final : public LightBackend, private Core {
     return {};
   }
 
-  bool canSequence() const override { return map().canSequence(); }
+  // The map must have the table registers, and a controller that reports
+  // its capacity must report room for one (0 means it holds no table).
+  bool canSequence() const override { return map().canSequence() && !(capacity_known_ && table_capacity_ == 0); }
 
   Status uploadTable(const std::vector<std::vector<float>>& table) override {
     if (!canSequence()) return LightBackend::uploadTable(table);
@@ -245,6 +247,7 @@ class ModbusLight final : public LightBackend, private Core {
       Status st = read1(mb::Reg::TableCapacity, n);
       if (!st) return st;
       table_capacity_ = n;
+      capacity_known_ = true;
     }
     if (params_.advance_delay_ms >= 0 && map().has(mb::Reg::AdvanceDelay)) {
       Status st = write1(mb::Reg::AdvanceDelay, static_cast<std::uint16_t>(params_.advance_delay_ms * 10));
@@ -307,6 +310,7 @@ class ModbusLight final : public LightBackend, private Core {
 
   std::size_t led_count_ = 0;
   std::size_t table_capacity_ = 0;
+  bool capacity_known_ = false;
   std::vector<std::uint16_t> last_direct_;
   std::vector<std::vector<std::uint16_t>> table_;
   bool table_live_ = false;

@@ -840,7 +840,8 @@ void registerV4l2Backends(BackendRegistry& registry, v4l2::V4l2Options options) 
                            std::make_unique<V4l2Camera>(c, std::move(p).value(), io, bus));
                      });
   registry.addTrigger(
-      "v4l2_software", [bus](const DeviceConfig&) -> Result<std::unique_ptr<TriggerBackend>> {
+      "v4l2_software", [bus](const DeviceConfig& c) -> Result<std::unique_ptr<TriggerBackend>> {
+        if (Status st = checkKnownParams(c, {}); !st) return std::move(st).error();  // it takes none
         return std::unique_ptr<TriggerBackend>(std::make_unique<SoftwarePulseTrigger>(bus));
       });
 }

@@ -52,6 +52,22 @@ Result<double> number(const json& o, const std::string& where, const char* key, 
   return v.get<double>();
 }
 
+// A string field or the default; errors name the field.
+Result<std::string> text(const json& o, const std::string& where, const char* key, const std::string& dflt) {
+  if (!o.contains(key)) return dflt;
+  if (!o.at(key).is_string()) return peerError(where + "." + key, "must be a string");
+  return o.at(key).get<std::string>();
+}
+
+Status onlyKeys(const json& o, const std::string& where, std::initializer_list<const char*> known) {
+  for (const auto& [key, v] : o.items()) {
+    bool ok = false;
+    for (const char* k : known) ok = ok || key == k;
+    if (!ok) return peerError(where + "." + key, "unknown field");
+  }
+  return {};
+}
+
 }  // namespace
 
 Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const json& sim_options,
@@ -73,6 +89,10 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
       const std::string where = "modbus[" + std::to_string(i) + "]";
       const json& o = list[i];
       if (!o.is_object()) return peerError(where, "must be an object");
+      if (Status st = onlyKeys(o, where, {"transport", "address", "port", "tty", "baud", "unit", "settle_ms",
+                                          "switch_ms", "advance_delay_ms", "realtime_priority"});
+          !st)
+        return std::move(st).error();
       modbus::ServerOptions opt;
       auto unit = number(o, where, "unit", 1, 1, 247);
       auto settle = number(o, where, "settle_ms", 1, 0, 10'000);
@@ -89,11 +109,15 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
       auto prio = number(o, where, "realtime_priority", 20, 0, 99);
       if (!prio) return std::move(prio).error();
       opt.realtime_priority = static_cast<int>(*prio);
-      const std::string transport = o.value("transport", std::string("tcp"));
+      auto transport_r = text(o, where, "transport", "tcp");
+      if (!transport_r) return std::move(transport_r).error();
+      const std::string transport = transport_r.value();
       Result<std::unique_ptr<modbus::ControllerServer>> server = peerError(where, "unreachable");
       std::string endpoint;
       if (transport == "tcp") {
-        const std::string address = o.value("address", std::string("127.0.0.1"));
+        auto address_r = text(o, where, "address", "127.0.0.1");
+        if (!address_r) return std::move(address_r).error();
+        const std::string address = address_r.value();
         auto port = number(o, where, "port", 1502, 0, 65535);
         if (!port) return std::move(port).error();
         server = modbus::ControllerServer::startTcp(world, address, static_cast<int>(*port), opt);
@@ -138,8 +162,13 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
         if (d.id == id && d.kind == drivers::DeviceKind::Camera) dev = &d;
       if (!dev) return peerError(where + ".device", "no camera \"" + id + "\" in the rig config");
       gige::FakeGigeOptions opt;
-      opt.address = o.value("address", std::string("127.0.0.1"));
-      opt.serial = o.value("serial", "SIM-" + id);
+      auto address = text(o, where, "address", "127.0.0.1");
+      if (!address) return std::move(address).error();
+      auto serial = text(o, where, "serial", "SIM-" + id);
+      if (!serial) return std::move(serial).error();
+      if (o.contains("params") && !o.at("params").is_object()) return peerError(where + ".params", "must be an object");
+      opt.address = address.value();
+      opt.serial = serial.value();
       opt.camera = *dev;
       opt.camera.id = id;  // its truth goes to truth/<device>/
       opt.camera.backend = "sim";

@@ -297,6 +297,17 @@ TEST_F(GpioTrigger, NoInputsMeansNoEdgesAndNoWait) {
   EXPECT_TRUE(m->callsOf("wait").empty());
 }
 
+// A typo must not leave a default in place silently.
+TEST_F(GpioTrigger, UnknownParameterIsRefusedNamingIt) {
+  auto p = baseParams();
+  p["pulse_width_ms"] = 1;
+  auto r = makeGpioTrigger(triggerConfig(p), m);
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.error().reason, "unknown_field");
+  EXPECT_EQ(r.error().field, "rig.json: devices[3].params.pulse_width_ms");
+  EXPECT_NE(r.error().message.find("pulse_width_us"), std::string::npos) << r.error().message;
+}
+
 TEST_F(GpioTrigger, MissingChipNamesChipAndField) {
   auto p = baseParams();
   p["chip"] = "gpiochip7";

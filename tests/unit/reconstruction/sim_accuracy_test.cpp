@@ -173,7 +173,16 @@ TEST_F(ProtocolStageAccuracy, GigeAndModbusTakeReconstructsLikeTheSimPath) {
   score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}, &take);
   ASSERT_FALSE(take.empty());
   const json manifest = simtest::readJson(take / "take.json");
-  for (const json& cam : manifest.at("cameras")) EXPECT_EQ(cam.value("backend", std::string("aravis")), "aravis");
+  // Both cameras really are aravis devices (not a sim fallback).
+  Conn c(daemon_->socket());
+  const json devices = c.ok("devices.list").at("devices");
+  int aravis = 0;
+  for (const json& d : devices) aravis += d.at("kind") == "camera" && d.at("backend") == "aravis";
+  EXPECT_EQ(aravis, 2) << devices.dump();
+  // devices.probe: every configured device answers; nothing differs.
+  const json probe = c.ok("devices.probe", json::object(), 20000);
+  EXPECT_TRUE(probe.at("differences").empty()) << probe.dump();
+  for (const json& d : probe.at("expected")) EXPECT_TRUE(d.at("found").get<bool>()) << d.dump();
   for (const json& shot : manifest.at("shots")) {
     if (shot.value("superseded", false)) continue;
     EXPECT_EQ(shot.at("readback").at("light_entry"), shot.at("index"));

@@ -31,6 +31,11 @@ struct DeviceConfig {
   std::string where;              // "rig.json: devices[2]" for error messages
 };
 
+// InvalidParams naming the first key of `c.params` not in `known`
+// ("rig.json: devices[3].params.pulse_width_ms: unknown parameter"), so a typo
+// never silently leaves a default in place. Back-end factories call it first.
+Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known);
+
 template <typename Backend>
 using Factory = std::function<Result<std::unique_ptr<Backend>>(const DeviceConfig&)>;
 

@@ -5,11 +5,18 @@
 // docs/backends/aravis.md describes the params, counters and policies.
 #pragma once
 
+#include <mutex>
+
 #include "polarig/drivers/registry.h"
 
 namespace polarig::drivers {
 
 // The daemon's entry point, as for every hardware back end.
 void registerAravisBackends(BackendRegistry& registry);
+
+// Aravis's device list (arv_update_device_list, arv_get_device_*) and
+// arv_camera_new are not thread-safe (AravisProject/aravis#164): every caller
+// in the process (camera open/recover, devices.probe) holds this.
+std::mutex& aravisDiscoveryMutex();
 
 }  // namespace polarig::drivers
