@@ -62,11 +62,18 @@ void ReconstructionWorker::stop() {
     std::lock_guard<std::mutex> g(mutex_);
     if (stopping_) return;
     stopping_ = true;
+    cancel_ = true;
     skipped_ += jobs_.size();
     jobs_.clear();
     cv_.notify_one();
   }
-  if (thread_.joinable()) thread_.join();
+  if (thread_.joinable()) {
+    // SCHED_IDLE gets no CPU while anything else runs: at shutdown the
+    // worker must reach its cancellation point now, not when the machine idles.
+    sched_param normal{};
+    pthread_setschedparam(thread_.native_handle(), SCHED_OTHER, &normal);
+    thread_.join();
+  }
 }
 
 void ReconstructionWorker::recordQc(const Job& job, const nlohmann::json& qc) {
@@ -95,7 +102,20 @@ void ReconstructionWorker::run() {
       jobs_.pop_front();
       busy_ = true;
     }
-    auto r = reconstruction::reconstructTake(job.dir, options_);
+    reconstruction::ReconOptions options = options_;
+    options.cancel = &cancel_;
+    auto r = reconstruction::reconstructTake(job.dir, options);
+    if (!r && r.error().reason == "cancelled") {
+      {
+        std::lock_guard<std::mutex> g(mutex_);
+        busy_ = false;
+        ++skipped_;
+      }
+      spdlog::warn("[{}] reconstruction cancelled by shutdown; run polarig reconstruct {} later", job.take_id,
+                   job.dir.string());
+      recordQc(job, {{"state", "skipped"}, {"reason", "shutdown"}});
+      continue;
+    }
     {
       std::lock_guard<std::mutex> g(mutex_);
       busy_ = false;

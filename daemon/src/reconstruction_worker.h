@@ -7,6 +7,7 @@
 // Thread-safety: thread-safe.
 #pragma once
 
+#include <atomic>
 #include <condition_variable>
 #include <deque>
 #include <filesystem>
@@ -33,8 +34,10 @@ class ReconstructionWorker {
   ~ReconstructionWorker();
 
   void submit(const std::string& take_id, const std::filesystem::path& take_dir);
-  // Lets the take in progress finish (the library cannot be cut short);
-  // takes still waiting are left for `polarig reconstruct`, counted as skipped.
+  // Cancels the take in progress at its next step (its recon/ stays as it
+  // was; its qc says "skipped", reason "shutdown") and lifts the worker out
+  // of SCHED_IDLE so that step comes soon even on a busy machine; takes
+  // still waiting are left for `polarig reconstruct`, counted as skipped.
   void stop();
   // reconstructions_{waiting, completed, failed, skipped}
   nlohmann::json counters() const;
@@ -55,6 +58,7 @@ class ReconstructionWorker {
   std::condition_variable cv_;
   std::deque<Job> jobs_;
   bool stopping_ = false;
+  std::atomic<bool> cancel_{false};  // the take in progress stops at its next step
   bool busy_ = false;
   std::uint64_t completed_ = 0, failed_ = 0, skipped_ = 0;
   std::thread thread_;

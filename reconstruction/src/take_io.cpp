@@ -465,8 +465,14 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
   const int threads = std::max(1, opt.threads);
   if (auto comp = exrCompression(opt.exr_compression); !comp) return std::move(comp).error();
   CameraMaps maps_buf;
+  auto cancelled = [&]() -> std::optional<Error> {
+    if (opt.cancel && opt.cancel->load())
+      return makeError(ErrorCode::NotAllowed, "cancelled", take_dir.string() + ": reconstruction cancelled");
+    return std::nullopt;
+  };
 
   for (const CameraInfo& cam : in.cameras) {
+    if (auto e = cancelled()) return std::move(*e);
     const double c0 = nowMs();
     const auto& refs = in.frames.at(cam.id);
     std::vector<ShotFrame> shots(refs.size());
@@ -491,7 +497,9 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
     const double c1 = nowMs();
 
     // One CameraMaps for every camera: same-sized cameras reuse its buffers.
+    if (auto e = cancelled()) return std::move(*e);
     if (Status st = reconstructCameraInto(cam, shots, in.leds, opt, maps_buf); !st) return std::move(st).error();
+    if (auto e = cancelled()) return std::move(*e);
     const CameraMaps* maps = &maps_buf;
     const double c2 = nowMs();
 
@@ -534,6 +542,7 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
   }
 
   // Every camera succeeded: rename them into place.
+  if (auto e = cancelled()) return std::move(*e);
   for (const Staged& s : staged) {
     const fs::path target = recon / s.camera;
     if (Status st = commitDir(s.tmp, target); !st) return std::move(st).error();

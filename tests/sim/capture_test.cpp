@@ -314,6 +314,35 @@ TEST_F(CaptureTest, SigtermMidTakeEndsItInterruptedAndRestartKeepsIt) {
   EXPECT_EQ(c2.ok("session.list").at("sessions").size(), 1u);
 }
 
+// SIGTERM right after a complete take, while its reconstruction runs: the
+// daemon stops promptly (the reconstruction is cancelled at its next step,
+// not waited for at SCHED_IDLE), exits 0, and leaves recon/ whole or absent
+// with the verdict in take.json: done, or skipped because of the shutdown.
+TEST_F(CaptureTest, SigtermDuringReconstructionStopsPromptlyAndLosesNothing) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"take."}}});
+  const json s = openSession(c);
+  c.ok("capture.start", {{"expression", "smile"}});
+  ASSERT_FALSE(c.waitEvent("take.completed", 20000).is_null());
+  const auto t0 = std::chrono::steady_clock::now();
+  EXPECT_EQ(daemon_->stop(SIGTERM), 0) << daemon_->logText();
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(10));
+  const fs::path take_dir = fs::path(s.at("path").get<std::string>()) / "takes" / "001-smile";
+  const json m = readJson(take_dir / "take.json");
+  EXPECT_EQ(m.at("status"), "complete");
+  const std::string state = m.at("qc").value("state", "");
+  EXPECT_TRUE(state == "done" || state == "skipped") << m.at("qc").dump();
+  if (state == "skipped") {
+    EXPECT_EQ(m.at("qc").at("reason"), "shutdown");
+  }
+  if (fs::exists(take_dir / "recon")) {
+    for (const auto& e : fs::directory_iterator(take_dir / "recon")) {
+      EXPECT_EQ(e.path().filename().string().find(".tmp"), std::string::npos) << e.path();
+    }
+  }
+  daemon_->start();  // the fixture's teardown expects a running daemon
+}
+
 TEST_F(CaptureTest, KilledDaemonsTakeIsMarkedInterruptedOnRestart) {
   Conn c(daemon_->socket());
   c.ok("events.subscribe", {{"topics", {"shot."}}});

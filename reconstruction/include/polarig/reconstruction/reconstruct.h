@@ -12,6 +12,7 @@
 #pragma once
 
 #include <array>
+#include <atomic>
 #include <filesystem>
 #include <optional>
 #include <string>
@@ -41,6 +42,10 @@ struct ReconOptions {
   double diffuse_normal_sigma_px = 1.0;
   double specular_normal_sigma_px = 1.5;
   std::string exr_compression = "zip";   // lossless: "none", "rle", "zips", "zip", "piz"
+  // Set by another thread to stop reconstructTake at its next step (between
+  // cameras and around each camera's compute and write): it then returns
+  // NotAllowed "cancelled" and leaves recon/ as it was.
+  const std::atomic<bool>* cancel = nullptr;
 };
 
 // One camera as take.json describes it.
