@@ -43,24 +43,13 @@ void registerHardwareBackends([[maybe_unused]] drivers::BackendRegistry& registr
 #endif
 }
 
-std::vector<std::string> hardwareBackendsBuilt() {
-  std::vector<std::string> names;
-#ifdef POLARIG_HAVE_ARAVIS
-  names.insert(names.end(), {"aravis", "aravis-software", "aravis-action"});
-#endif
-#ifdef POLARIG_HAVE_V4L2
-  names.insert(names.end(), {"v4l2", "v4l2_software"});
-#endif
-#ifdef POLARIG_HAVE_MODBUS
-  names.push_back("modbus");
-#endif
-#ifdef POLARIG_HAVE_GPIO
-  names.insert(names.end(), {"gpio", "gpio-lc"});
-#endif
-#ifdef POLARIG_HAVE_FTDI
-  names.push_back("ftdi");
-#endif
-  return names;
+std::vector<std::string> hardwareBackendNames(const drivers::BackendRegistry& registry) {
+  std::set<std::string> names;
+  for (auto kind : {drivers::DeviceKind::Camera, drivers::DeviceKind::Light, drivers::DeviceKind::Polarizer,
+                    drivers::DeviceKind::Trigger})
+    for (const std::string& n : registry.names(kind))
+      if (n != "sim") names.insert(n);
+  return {names.begin(), names.end()};
 }
 
 namespace {
@@ -174,7 +163,8 @@ void matchDevice(const drivers::DeviceConfig& d, const json& found, json& entry)
 
 }  // namespace
 
-json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const drivers::Rig& rig) {
+json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const drivers::Rig& rig,
+                   const drivers::BackendRegistry& registry) {
   json found = discoverAravis();
   found["v4l2"] = json::array();
   found["gpio"] = json::array();
@@ -219,7 +209,7 @@ json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const dri
         differences.push_back("camera " + cam.value("id", "") + " at " + cam.value("address", "") +
                               " answers but is not in the rig config");
   return {{"found", found}, {"expected", entries}, {"differences", differences},
-          {"backends_built", hardwareBackendsBuilt()}};
+          {"backends_built", hardwareBackendNames(registry)}};
 }
 
 }  // namespace polarig::daemon

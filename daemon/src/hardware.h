@@ -18,13 +18,14 @@ namespace polarig::daemon {
 // aravis-action, v4l2, v4l2_software, modbus, gpio, gpio-lc, ftdi).
 void registerHardwareBackends(drivers::BackendRegistry& registry);
 
-// The back ends built in, by name, for rig.info and the probe.
-std::vector<std::string> hardwareBackendsBuilt();
+// The hardware back ends a registry holds (every name but "sim"), sorted.
+std::vector<std::string> hardwareBackendNames(const drivers::BackendRegistry& registry);
 
 // {found: {gige: [...], usb3vision: [...], v4l2: [...], gpio: [...], ftdi: [...]},
 //  expected: [{id, kind, backend, wants, found, matched?, state?, problem?}],
 //  differences: ["cam0 (aravis): no camera answers as 10.0.0.21", ...]}.
 // Blocks for discovery (about 1 s); run it off the I/O thread.
-nlohmann::json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const drivers::Rig& rig);
+nlohmann::json probeHardware(const std::vector<drivers::DeviceConfig>& expected, const drivers::Rig& rig,
+                             const drivers::BackendRegistry& registry);
 
 }  // namespace polarig::daemon

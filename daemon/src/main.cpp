@@ -117,7 +117,7 @@ int main(int argc, char** argv) {
                                  });
   service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
   service.setAttachmentSource([&peers] { return peers.value()->takeAttachments(); });
-  service.setProber([&cfg, &rig] { return daemon::probeHardware(cfg.devices, *rig.value()); });
+  service.setProber([&cfg, &rig, &registry] { return daemon::probeHardware(cfg.devices, *rig.value(), registry); });
   std::unique_ptr<daemon::ReconstructionWorker> recon;
   if (cfg.reconstruct_after_take) {
     recon = std::make_unique<daemon::ReconstructionWorker>(
