@@ -31,6 +31,21 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
         name, [&svc, fn](protocol::Call& call) { answer(call, (svc.*fn)(call.params)); }, false);
   };
 
+  // Methods answered later, from another thread (capture.wait, devices.probe).
+  using DeferredFn = void (CaptureService::*)(const json&, Answer);
+  auto addDeferred = [&](const std::string& name, DeferredFn fn) {
+    server.addMethod(
+        name,
+        [&svc, fn](protocol::Call& call) {
+          auto reply = call.reply;
+          (svc.*fn)(call.params, [reply](Result<json> r) {
+            if (r) reply->result(std::move(r).value());
+            else reply->error(r.error());
+          });
+        },
+        false);
+  };
+
   server.addMethod("rig.info", [&svc](protocol::Call& c) { answer(c, svc.rigInfo()); }, false);
   server.addMethod("rig.status", [&svc](protocol::Call& c) { answer(c, svc.rigStatus()); }, false);
   server.addMethod("devices.list", [&svc](protocol::Call& c) { answer(c, svc.devicesList()); }, false);
@@ -42,26 +57,8 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
   addRead("session.list", &CaptureService::sessionList);
 
   add("capture.start", &CaptureService::captureStart, true);
-  server.addMethod(
-      "capture.wait",
-      [&svc](protocol::Call& call) {
-        auto reply = call.reply;
-        svc.captureWait(call.params, [reply](Result<json> r) {
-          if (r) reply->result(std::move(r).value());
-          else reply->error(r.error());
-        });
-      },
-      false);
-  server.addMethod(
-      "devices.probe",
-      [&svc](protocol::Call& call) {
-        auto reply = call.reply;
-        svc.devicesProbe(call.params, [reply](Result<json> r) {
-          if (r) reply->result(std::move(r).value());
-          else reply->error(r.error());
-        });
-      },
-      false);
+  addDeferred("capture.wait", &CaptureService::captureWait);
+  addDeferred("devices.probe", &CaptureService::devicesProbe);
   add("capture.pause", &CaptureService::capturePause, true);
   add("capture.resume", &CaptureService::captureResume, true);
   add("capture.abort", &CaptureService::captureAbort, true);
