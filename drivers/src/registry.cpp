@@ -4,20 +4,24 @@
 
 namespace polarig::drivers {
 
-Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known) {
-  if (!c.params.is_object()) return {};
-  for (const auto& [key, value] : c.params.items()) {
+Status checkKnownKeys(const nlohmann::json& obj, const std::string& where, std::initializer_list<const char*> known,
+                      const std::string& what) {
+  if (!obj.is_object()) return {};
+  for (const auto& [key, value] : obj.items()) {
     bool ok = false;
     for (const char* k : known) ok = ok || key == k;
     if (!ok) {
       std::string list;
       for (const char* k : known) list += (list.empty() ? "" : ", ") + std::string(k);
-      return paramError(c.where + ".params." + key, "unknown_field",
-                        c.where + ".params." + key + ": unknown parameter for backend \"" + c.backend +
-                            "\" (known: " + list + ")");
+      return paramError(where + "." + key, "unknown_field",
+                        where + "." + key + ": unknown parameter" + what + " (known: " + list + ")");
     }
   }
   return {};
+}
+
+Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known) {
+  return checkKnownKeys(c.params, c.where + ".params", known, " for backend \"" + c.backend + "\"");
 }
 
 std::vector<std::string> BackendRegistry::names(DeviceKind kind) const {

@@ -59,15 +59,6 @@ Result<std::string> text(const json& o, const std::string& where, const char* ke
   return o.at(key).get<std::string>();
 }
 
-Status onlyKeys(const json& o, const std::string& where, std::initializer_list<const char*> known) {
-  for (const auto& [key, v] : o.items()) {
-    bool ok = false;
-    for (const char* k : known) ok = ok || key == k;
-    if (!ok) return peerError(where + "." + key, "unknown field");
-  }
-  return {};
-}
-
 }  // namespace
 
 Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const json& sim_options,
@@ -76,8 +67,7 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
   if (!sim_options.is_object() || !sim_options.contains("peers")) return peers;
   const json& spec = sim_options.at("peers");
   if (!spec.is_object()) return peerError("", "must be an object");
-  for (const auto& [key, value] : spec.items())
-    if (key != "modbus" && key != "gige") return peerError(key, "unknown peer kind (modbus, gige)");
+  if (Status st = drivers::checkKnownKeys(spec, "sim.peers", {"modbus", "gige"}); !st) return std::move(st).error();
 
   if (spec.contains("modbus")) {
     const json& list = spec.at("modbus");
@@ -89,8 +79,9 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
       const std::string where = "modbus[" + std::to_string(i) + "]";
       const json& o = list[i];
       if (!o.is_object()) return peerError(where, "must be an object");
-      if (Status st = onlyKeys(o, where, {"transport", "address", "port", "tty", "baud", "unit", "settle_ms",
-                                          "switch_ms", "advance_delay_ms", "realtime_priority"});
+      if (Status st = drivers::checkKnownKeys(o, "sim.peers." + where,
+                                              {"transport", "address", "port", "tty", "baud", "unit", "settle_ms",
+                                               "switch_ms", "advance_delay_ms", "realtime_priority"});
           !st)
         return std::move(st).error();
       modbus::ServerOptions opt;
@@ -151,9 +142,8 @@ Result<std::unique_ptr<Peers>> Peers::start(std::shared_ptr<World> world, const 
       const std::string where = "gige[" + std::to_string(i) + "]";
       const json& o = list[i];
       if (!o.is_object()) return peerError(where, "must be an object");
-      for (const auto& [key, v] : o.items())
-        if (key != "device" && key != "address" && key != "serial" && key != "params")
-          return peerError(where + "." + key, "unknown field (device, address, serial, params)");
+      if (Status st = drivers::checkKnownKeys(o, "sim.peers." + where, {"device", "address", "serial", "params"}); !st)
+        return std::move(st).error();
       if (!o.contains("device") || !o.at("device").is_string())
         return peerError(where + ".device", "must name the rig config camera whose calibration it renders");
       const std::string id = o.at("device").get<std::string>();

@@ -35,6 +35,11 @@ struct DeviceConfig {
 // ("rig.json: devices[3].params.pulse_width_ms: unknown parameter"), so a typo
 // never silently leaves a default in place. Back-end factories call it first.
 Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known);
+// The same for any config object: InvalidParams "unknown_field" naming
+// `where.<key>` for the first key not in `known` (`what` ends the message's
+// first part, e.g. " for backend \"gpio\"").
+Status checkKnownKeys(const nlohmann::json& obj, const std::string& where, std::initializer_list<const char*> known,
+                      const std::string& what = "");
 
 template <typename Backend>
 using Factory = std::function<Result<std::unique_ptr<Backend>>(const DeviceConfig&)>;
