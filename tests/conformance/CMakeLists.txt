@@ -14,5 +14,8 @@ target_include_directories(polarig_camera_conformance PRIVATE ${CMAKE_CURRENT_SO
 target_link_libraries(polarig_camera_conformance PRIVATE ${_conformance_libs}
   GTest::gtest GTest::gtest_main GTest::gmock polarig_warnings)
 # Serialised: a fake GigE camera binds UDP 3956 on its address, one at a time.
+# RUN_SERIAL too: the aravis instance streams real GVSP over loopback, and a
+# test busy on the other core can starve its receive thread until packets
+# drop (a frame then arrives Corrupt, seen once in a full ctest -j2 run).
 gtest_discover_tests(polarig_camera_conformance DISCOVERY_TIMEOUT 60
-  PROPERTIES LABELS "conformance" TIMEOUT 240 RESOURCE_LOCK camera_conformance)
+  PROPERTIES LABELS "conformance" TIMEOUT 240 RESOURCE_LOCK camera_conformance RUN_SERIAL TRUE)
