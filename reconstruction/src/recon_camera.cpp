@@ -554,6 +554,9 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   if (!dark) {
     ambient = estimateAmbient(images, cam.black_level, p.min_signal, ambient_samples);
     ambient_source = ambient_samples ? "background pixels" : "none (no background seen)";
+    // Values are measured above black + ambient, but the ambient photons are
+    // noise in every shot (a dark frame's measured noise already holds them).
+    p.rn2 += static_cast<float>(ambient) * p.inv_epd;
   }
 
   const bool diffuse = plan.diffuse != detail::DiffuseMethod::None;

@@ -142,5 +142,23 @@ TEST(Analytic, SaturationIsMasked) {
       }
 }
 
+// Without a dark shot the ambient level is estimated, and its photons are
+// noise too: background that sees only ambient light must not count as
+// "parallel below cross beyond noise" (it did: 1.5 % of the sim's frame).
+TEST(Analytic, AmbientNoiseIsNotSpecularNegative) {
+  const CameraInfo cam = offAxis();
+  const auto leds = testLeds();
+  Scene noisy;
+  noisy.ambient = 0.016;  // ~48 DN of stray light, the sim rig's level
+  noisy.noise_scale = 1;
+  const auto shots = render(cam, protocol8(), leds, noisy);
+  auto r = reconstructCamera(cam, shots, leds, ReconOptions{});
+  ASSERT_TRUE(r.ok()) << r.error().message;
+  const auto& info = r.value().info;
+  EXPECT_EQ(info["parameters"]["ambient_source"], "background pixels") << info["parameters"].dump();
+  // 4 sigma on Gaussian noise: about 3e-5 of the background by chance.
+  EXPECT_LT(info["metrics"]["specular_negative_fraction"].get<double>(), 1e-3) << info["metrics"].dump();
+}
+
 }  // namespace
 }  // namespace polarig::recontest
