@@ -7,3 +7,9 @@ foreach(b sequencer_bench frame_path_bench recon_bench)
   set_target_properties(${b} PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 endforeach()
 target_link_libraries(recon_bench PRIVATE polarig_reconstruction opencv_imgcodecs)
+
+# An accuracy study (prints errors, not times): docs/reconstruction.md "Denoising".
+add_executable(recon_filter_study recon_filter_study.cpp)
+target_link_libraries(recon_filter_study PRIVATE polarig_reconstruction opencv_imgcodecs CLI11::CLI11
+  polarig_warnings)
+set_target_properties(recon_filter_study PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
