@@ -9,9 +9,10 @@
 // 1.5 px specular, on the normal vectors only; albedo unfiltered) the targets
 // are met and asserted for polarized-gradient-15 and lambertian-3, and for the
 // diffuse normals of polarized-gradient-8. NOT MET: polarized-gradient-8's
-// specular normals (about 1.2 degrees: one-sided gradients double the
-// variance, and wider filters lose more detail than noise); that one limit is
-// a regression guard at measured + 30 %. docs/reconstruction.md has the numbers.
+// specular normals (about 1.2 degrees: one-sided gradients carry 3-4.6x the
+// variance, and no filter shape measured gets under 1.12 degrees, see
+// bench/recon_filter_study.cpp); that one limit is a regression guard at
+// measured + 30 %. docs/reconstruction.md has the numbers.
 #include <gtest/gtest.h>
 
 #include "../../sim/daemon_fixture.h"
@@ -110,8 +111,8 @@ Daemon* SimAccuracy::daemon_ = nullptr;
 
 // Measured 0.57 / 0.85 deg (unfiltered: 1.61 / 3.62).
 TEST_F(SimAccuracy, PolarizedGradient15) { score("polarized-gradient-15", true, {kTargetDeg, kTargetDeg}); }
-// Measured 0.87 / 1.24 deg (unfiltered 2.82 / 6.21; no complement pairs: about
-// twice the variance). Specular: regression guard, target not met.
+// Measured 0.87 / 1.24 deg (unfiltered 2.82 / 6.21; no complement pairs: 3-4.6x
+// the variance). Specular: regression guard, target not met.
 TEST_F(SimAccuracy, PolarizedGradient8) { score("polarized-gradient-8", true, {kTargetDeg, 1.6}); }
 // Measured 0.40 deg where all three lights reach (unfiltered 1.06).
 TEST_F(SimAccuracy, Lambertian3) { score("lambertian-3", false, {kTargetDeg, 0.0}); }
