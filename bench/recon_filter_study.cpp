@@ -108,7 +108,7 @@ Take loadTake(const fs::path& dir, const std::string& camera_id) {
 
 // The reflection-vector numerators (3 CV_32F planes: x, y, z) as the plan makes them.
 std::vector<cv::Mat> numerators(const Take& take, std::string& method) {
-  std::map<std::string, cv::Mat> img;  // "x+/cross" -> float image
+  std::map<std::string, cv::Mat> img;  // "xp_cross" -> float image
   for (const ShotFrame& s : take.shots) {
     cv::Mat f;
     s.image.convertTo(f, CV_32F);
