@@ -43,6 +43,11 @@ class AravisCameraUnderTest final : public CameraUnderTest {
                        {"bit_depth", 12}};
     o.camera.calibration = cal_;
     o.camera.where = "conformance: sim/gige camera";
+    // ArvGvFakeCamera sends the first frame after AcquisitionStart only on
+    // its 100 ms idle poll tick, so a whole pulse train (at most 6 pulses,
+    // 100 ms: PulsesGiveFramesInOrderNearThePulse) can be rendered before
+    // any frame leaves. The default 4 (+1 in flight) dropped the 6th frame.
+    o.queue_frames = 6;
     auto fake = sim::gige::FakeGigeCamera::create(world_, o);
     if (!fake) return std::move(fake).error();
     fake_ = std::move(fake).value();

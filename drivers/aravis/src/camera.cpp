@@ -3,12 +3,17 @@
 
 #include "polarig/drivers/aravis/backends.h"
 
+#include <arpa/inet.h>
+#include <dirent.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 #include <time.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <condition_variable>
+#include <cstdlib>
 #include <cstring>
 #include <map>
 #include <mutex>
@@ -69,6 +74,35 @@ std::string bufferStatusName(ArvBufferStatus s) {
   }
 }
 
+// The descriptor of this process's UDP socket bound to exactly `address`, or
+// -1. Aravis 0.8 does not hand out its GVSP stream socket; this finds it.
+int udpSocketBoundTo(const sockaddr_in& address) {
+  DIR* dir = opendir("/proc/self/fd");
+  if (!dir) return -1;
+  int found = -1;
+  while (const dirent* entry = readdir(dir)) {
+    char* end = nullptr;
+    const long fd = std::strtol(entry->d_name, &end, 10);
+    if (end == entry->d_name || *end != '\0' || fd == dirfd(dir)) continue;
+    int type = 0;
+    socklen_t type_len = sizeof type;
+    if (getsockopt(static_cast<int>(fd), SOL_SOCKET, SO_TYPE, &type, &type_len) != 0 ||
+        type != SOCK_DGRAM)
+      continue;
+    sockaddr_in bound{};
+    socklen_t bound_len = sizeof bound;
+    if (getsockname(static_cast<int>(fd), reinterpret_cast<sockaddr*>(&bound), &bound_len) != 0 ||
+        bound.sin_family != AF_INET)
+      continue;
+    if (bound.sin_port == address.sin_port && bound.sin_addr.s_addr == address.sin_addr.s_addr) {
+      found = static_cast<int>(fd);
+      break;
+    }
+  }
+  closedir(dir);
+  return found;
+}
+
 // Process-wide registry of open aravis cameras, for the trigger back ends.
 std::mutex& registryMutex() {
   static std::mutex m;
@@ -109,6 +143,7 @@ struct AravisCamera::Impl {
   bool is_gv = false;
   gulong control_lost_handler = 0;
   std::size_t payload = 0;
+  int socket_buffer_kernel_bytes = 0;  // SO_RCVBUF as the kernel reports it; 0: not set at open
   nlohmann::json info = nlohmann::json::object();
   std::map<std::string, std::uint64_t> stream_stats_closed;  // summed over earlier streams
 
@@ -435,12 +470,50 @@ struct AravisCamera::Impl {
                                                          : ARV_GV_STREAM_PACKET_RESEND_NEVER),
                    "packet-timeout", static_cast<guint>(params.packet_timeout_ms * 1000), "frame-retention",
                    static_cast<guint>(params.frame_retention_ms * 1000), static_cast<char*>(nullptr));
+      applySocketBufferNow();
     }
     payload = arv_camera_get_payload(camera.get(), err.out());
     if (err.failed()) return err.toError(id, "cannot read PayloadSize");
     for (int i = 0; i < params.stream_buffers; ++i)
       arv_stream_push_buffer(stream.get(), arv_buffer_new_allocate(payload));
     return {};
+  }
+
+  // Aravis applies "socket-buffer-size" only when its stream thread starts
+  // the first frame, so until then the GVSP socket has the kernel default
+  // (net.core.rmem_default, 212992 B: 12 datagrams of 9000 B on loopback, not
+  // two frames of 38 KB). A camera that buffered frames while acquisition
+  // started sends them back to back, and a stream thread a few ms late loses
+  // them there (the fake camera cannot resend). So the size is set here,
+  // before acquisition; Aravis later sets the same value again.
+  void applySocketBufferNow() {
+    socket_buffer_kernel_bytes = 0;
+    auto* gv_stream = ARV_GV_STREAM(stream.get());
+    auto* host_address =
+        G_INET_SOCKET_ADDRESS(arv_gv_device_get_interface_address(ARV_GV_DEVICE(device)));
+    sockaddr_in bound{};
+    if (!host_address ||
+        !g_socket_address_to_native(G_SOCKET_ADDRESS(host_address), &bound, sizeof bound, nullptr) ||
+        bound.sin_family != AF_INET) {
+      spdlog::warn("aravis camera {}: no IPv4 stream address; socket buffer applies from the first frame",
+                   id);
+      return;
+    }
+    bound.sin_port = htons(arv_gv_stream_get_port(gv_stream));
+    const int fd = udpSocketBoundTo(bound);
+    int bytes = params.socket_buffer_bytes;
+    if (fd < 0 || setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &bytes, sizeof bytes) != 0) {
+      spdlog::warn("aravis camera {}: stream socket not found; socket buffer applies from the first frame", id);
+      return;
+    }
+    socklen_t len = sizeof bytes;
+    if (getsockopt(fd, SOL_SOCKET, SO_RCVBUF, &bytes, &len) != 0) bytes = 0;
+    socket_buffer_kernel_bytes = bytes;
+    // The kernel doubles what it grants (bookkeeping overhead) and caps the
+    // request at net.core.rmem_max.
+    if (bytes / 2 < params.socket_buffer_bytes)
+      spdlog::warn("aravis camera {}: socket buffer {} B asked, {} B granted: raise net.core.rmem_max", id,
+                   params.socket_buffer_bytes, bytes / 2);
   }
 
   void buildInfo(const std::string& name) {
@@ -475,7 +548,9 @@ struct AravisCamera::Impl {
       info["timestamp"]["why"] = "camera has no timestamp latch: host receive time minus exposure and readout";
     if (is_gv) {
       info["packet_size"] = params.packet_size;
-      info["socket_buffer"] = {{"mode", "fixed"}, {"bytes", params.socket_buffer_bytes}};
+      info["socket_buffer"] = {{"mode", "fixed"},
+                               {"bytes", params.socket_buffer_bytes},
+                               {"kernel_bytes", socket_buffer_kernel_bytes}};
       info["packet_resend"] = params.packet_resend;
       info["packet_socket"] = false;
       info["heartbeat_timeout_ms"] = params.heartbeat_timeout_ms;
