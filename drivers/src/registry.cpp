@@ -21,6 +21,8 @@ Status checkKnownKeys(const nlohmann::json& obj, const std::string& where, std::
 }
 
 Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known) {
+  if (!c.params.is_object())
+    return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
   return checkKnownKeys(c.params, c.where + ".params", known, " for backend \"" + c.backend + "\"");
 }
 

@@ -301,8 +301,6 @@ Result<std::uint16_t> usbId(const DeviceConfig& c, const std::string& key, std::
 
 Result<std::unique_ptr<TriggerBackend>> makeFtdiTrigger(const DeviceConfig& c,
                                                         std::shared_ptr<UsbBus> bus) {
-  if (!c.params.is_object())
-    return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
   if (Status st = checkKnownParams(c, {"vid", "pid", "serial", "interface", "line", "active_low", "pulse_width_us",
                                        "usb_timeout_ms", "bitbang_rate_factor", "max_byte_rate_hz"});
       !st)

@@ -204,8 +204,6 @@ class GpioLcPolarizer final : public PolarizerBackend {
 
 Result<std::unique_ptr<PolarizerBackend>> makeGpioLcPolarizer(const DeviceConfig& c,
                                                               std::shared_ptr<GpioLines> lines) {
-  if (!c.params.is_object())
-    return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
   if (Status st = checkKnownParams(c, {"chip", "line", "cross_level", "switch_ms", "active_low", "complement_line",
                                        "enable_line"});
       !st)

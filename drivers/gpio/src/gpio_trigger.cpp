@@ -247,8 +247,6 @@ class GpioTrigger final : public TriggerBackend {
 
 Result<std::unique_ptr<TriggerBackend>> makeGpioTrigger(const DeviceConfig& c,
                                                         std::shared_ptr<GpioLines> lines) {
-  if (!c.params.is_object())
-    return paramError(c.where + ".params", "bad_type", c.where + ": params must be an object");
   if (Status st = checkKnownParams(c, {"chip", "line", "pulse_width_us", "active_low", "exposure_inputs"}); !st)
     return std::move(st).error();
   Params p(c);

@@ -308,6 +308,13 @@ TEST_F(GpioTrigger, UnknownParameterIsRefusedNamingIt) {
   EXPECT_NE(r.error().message.find("pulse_width_us"), std::string::npos) << r.error().message;
 }
 
+TEST_F(GpioTrigger, ParamsThatAreNotAnObjectAreRefused) {
+  auto r = makeGpioTrigger(triggerConfig(nlohmann::json::array({1, 2})), m);
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.error().reason, "bad_type");
+  EXPECT_EQ(r.error().field, "rig.json: devices[3].params");
+}
+
 TEST_F(GpioTrigger, MissingChipNamesChipAndField) {
   auto p = baseParams();
   p["chip"] = "gpiochip7";

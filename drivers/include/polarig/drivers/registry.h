@@ -33,7 +33,8 @@ struct DeviceConfig {
 
 // InvalidParams naming the first key of `c.params` not in `known`
 // ("rig.json: devices[3].params.pulse_width_ms: unknown parameter"), so a typo
-// never silently leaves a default in place. Back-end factories call it first.
+// never silently leaves a default in place; "bad_type" when params is not an
+// object. Back-end factories call it first.
 Status checkKnownParams(const DeviceConfig& c, std::initializer_list<const char*> known);
 // The same for any config object: InvalidParams "unknown_field" naming
 // `where.<key>` for the first key not in `known` (`what` ends the message's
