@@ -141,33 +141,38 @@ struct Scorer {
   cv::Mat truth;  // CV_32FC3 (z, y, x)
   cv::Mat valid;  // CV_8U, truth mask ∩ library mask
 
-  // Mean angular error of half vectors made from filtered reflection vectors.
-  double operator()(const std::vector<cv::Mat>& r) const {
+  // Mean angular error over the valid pixels of `estimate(x, y)`, a normal in
+  // the maps' (z, y, x) order; a zero vector is skipped.
+  template <typename Estimate>
+  double meanError(Estimate estimate) const {
     double sum = 0;
     std::size_t n = 0;
     for (int y = 0; y < valid.rows; ++y)
       for (int x = 0; x < valid.cols; ++x) {
         if (!valid.at<std::uint8_t>(y, x)) continue;
-        const double u = (x - cam.cx) / cam.fx, w = (y - cam.cy) / cam.fy;
-        double ray[3];
-        for (int i = 0; i < 3; ++i)  // R^T (u, w, 1): rig frame
-          ray[i] = cam.rotation[static_cast<std::size_t>(0 * 3 + i)] * u +
-                   cam.rotation[static_cast<std::size_t>(1 * 3 + i)] * w + cam.rotation[static_cast<std::size_t>(2 * 3 + i)];
-        const double rl = std::sqrt(ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]);
-        double v[3] = {r[0].at<float>(y, x), r[1].at<float>(y, x), r[2].at<float>(y, x)};
-        const double vl = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
-        if (vl <= 0) continue;
-        double h[3];
-        for (int i = 0; i < 3; ++i) h[i] = v[i] / vl - ray[i] / rl;
-        const double hl = std::sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2]);
-        const cv::Vec3f t = truth.at<cv::Vec3f>(y, x);  // (z, y, x)
-        const double tl = cv::norm(t);
-        if (hl <= 0 || tl <= 0) continue;
-        const double c = (h[0] * t[2] + h[1] * t[1] + h[2] * t[0]) / (hl * tl);
-        sum += std::acos(std::clamp(c, -1.0, 1.0)) * 180 / M_PI;
+        const cv::Vec3d e = estimate(x, y), t = truth.at<cv::Vec3f>(y, x);
+        const double el = cv::norm(e), tl = cv::norm(t);
+        if (el <= 0 || tl <= 0) continue;
+        sum += std::acos(std::clamp(e.dot(t) / (el * tl), -1.0, 1.0)) * 180 / M_PI;
         ++n;
       }
     return n ? sum / static_cast<double>(n) : NAN;
+  }
+
+  // Half vectors made from filtered reflection vectors (planes x, y, z).
+  double operator()(const std::vector<cv::Mat>& r) const {
+    return meanError([&](int x, int y) {
+      const double u = (x - cam.cx) / cam.fx, w = (y - cam.cy) / cam.fy;
+      double ray[3];
+      for (int i = 0; i < 3; ++i)  // R^T (u, w, 1): rig frame
+        ray[i] = cam.rotation[static_cast<std::size_t>(0 * 3 + i)] * u +
+                 cam.rotation[static_cast<std::size_t>(1 * 3 + i)] * w + cam.rotation[static_cast<std::size_t>(2 * 3 + i)];
+      const double rl = std::sqrt(ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]);
+      const double v[3] = {r[0].at<float>(y, x), r[1].at<float>(y, x), r[2].at<float>(y, x)};
+      const double vl = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+      if (vl <= 0) return cv::Vec3d(0, 0, 0);
+      return cv::Vec3d(v[2] / vl - ray[2] / rl, v[1] / vl - ray[1] / rl, v[0] / vl - ray[0] / rl);
+    });
   }
 };
 
@@ -222,17 +227,8 @@ int main(int argc, char** argv) {
     o.specular_normal_sigma_px = sigma;
     auto maps = reconstructCamera(take.cam, take.shots, take.leds, o);
     if (!maps) fail(maps.error().message);
-    double sum = 0;
-    std::size_t n = 0;
-    for (int y = 0; y < score.valid.rows; ++y)
-      for (int x = 0; x < score.valid.cols; ++x) {
-        if (!score.valid.at<std::uint8_t>(y, x)) continue;
-        const cv::Vec3f a = maps.value().normal_specular.at<cv::Vec3f>(y, x), b = score.truth.at<cv::Vec3f>(y, x);
-        if (cv::norm(a) <= 0 || cv::norm(b) <= 0) continue;
-        sum += std::acos(std::clamp(a.dot(b) / (cv::norm(a) * cv::norm(b)), -1.0, 1.0)) * 180 / M_PI;
-        ++n;
-      }
-    return sum / static_cast<double>(n);
+    const cv::Mat& normals = maps.value().normal_specular;
+    return score.meanError([&](int x, int y) { return cv::Vec3d(normals.at<cv::Vec3f>(y, x)); });
   };
 
   std::vector<cv::Mat> spectra(3);
