@@ -3,6 +3,7 @@
 add_library(polarig_drivers STATIC
   src/buffer_pool.cpp
   src/device.cpp
+  src/link_supervisor.cpp
   src/roles.cpp
   src/registry.cpp)
 target_include_directories(polarig_drivers PUBLIC include)

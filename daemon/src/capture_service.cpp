@@ -211,6 +211,7 @@ json CaptureService::statusLocked() const {
   counters["frames_dropped"] = seq.frames_dropped;
   counters["frames_unexpected"] = seq.frames_unexpected;
   counters["shots_retaken"] = seq.shots_retaken;
+  counters["probe_frames"] = seq.probe_frames;
   counters["frame_inbox_overflow"] = seq.inbox_overflow;
   counters["events_dropped"] = events_dropped_ ? events_dropped_() : 0;
   counters["frames_queued"] = writer_.queued();

@@ -16,6 +16,7 @@
 #include "methods.h"
 #include "polarig/common/socket_path.h"
 #include "polarig/config/rig_config.h"
+#include "polarig/drivers/link_supervisor.h"
 #include "polarig/protocol/server.h"
 #include "polarig/reconstruction/reconstruct.h"
 #include "polarig/sim/backends.h"
@@ -117,7 +118,11 @@ int main(int argc, char** argv) {
                                  });
   service.setEventsDroppedSource([&server] { return server.eventsDropped(); });
   service.setAttachmentSource([&peers] { return peers.value()->takeAttachments(); });
-  service.setProber([&cfg, &rig, &registry] { return daemon::probeHardware(cfg.devices, *rig.value(), registry); });
+  service.setProber([&cfg, &rig, &registry, &seq] {
+    nlohmann::json probe = daemon::probeHardware(cfg.devices, *rig.value(), registry);
+    probe["trigger_check"] = seq.checkTrigger().toJson();  // does each camera expose on the rig's trigger?
+    return probe;
+  });
   std::unique_ptr<daemon::ReconstructionWorker> recon;
   if (cfg.reconstruct_after_take) {
     recon = std::make_unique<daemon::ReconstructionWorker>(
@@ -132,6 +137,9 @@ int main(int argc, char** argv) {
     d->setStateListener([&service](const std::string& id, drivers::DeviceState s, const std::string& why) {
       service.onDeviceState(id, s, why);
     });
+  // Lost devices are noticed and reconnected by themselves (not during a take).
+  drivers::LinkSupervisor links(rig.value()->all(), drivers::LinkSupervisorOptions{}, [&seq] { return !seq.busy(); });
+  links.start();
   daemon::registerMethods(server, service);
   server.start();
   spdlog::info("polarigd {} ready: rig \"{}\" ({}), {} cameras, socket {}, storage {}", POLARIG_VERSION,
@@ -141,6 +149,7 @@ int main(int argc, char** argv) {
   int sig = 0;
   sigwait(&stop_signals, &sig);
   spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  links.stop();
   service.shutdown(clock.now() + 10 * kSecond);
   if (recon) recon->stop();
   server.stop();

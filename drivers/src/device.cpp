@@ -132,6 +132,17 @@ bool Device::linkUp() {
   return !lost;
 }
 
+bool Device::checkLink() {
+  bool lost = false;
+  {
+    std::lock_guard<std::mutex> g(call_mutex_);
+    if (state() == DeviceState::Closed) return false;
+    lost = backendBase().disconnected() || !backendBase().probeLink();
+  }
+  if (lost) setState(DeviceState::Disconnected, id_ + ": link lost (no answer to a link check)");
+  return !lost;
+}
+
 Status Device::injectFault(const std::string& fault, int count) {
   std::lock_guard<std::mutex> g(call_mutex_);
   Status st = backendBase().injectFault(fault, count);
@@ -163,6 +174,9 @@ Status Device::guarded(const char* op, const std::function<Status()>& call) {
     if (e.device.empty()) e.device = id_;
     if (e.code != ErrorCode::DeviceFault) e.code = ErrorCode::DeviceFault;
     counters_.add(std::string(op) + "_failures");
+    // An error that names another device (a software trigger whose camera
+    // is gone) is that device's fault: this one's state stays as it was.
+    if (e.device != id_ && !backendBase().disconnected()) return e;
     const bool lost = backendBase().disconnected() || e.reason == "disconnected";
     setState(lost ? DeviceState::Disconnected : DeviceState::Fault, e.message);
     return e;

@@ -11,12 +11,15 @@ Latencies latenciesOf(const drivers::Rig& rig) {
   lat.light_settle_ns = rig.light().timing().latency_ns;
   lat.polarizer_switch_ns = rig.polarizer().timing().latency_ns;
   lat.trigger_jitter_ns = rig.trigger().timing().latency_ns;
+  TimeNs camera_jitter = 0;
   for (const drivers::Camera* camera : rig.cameras()) {
     const drivers::CameraModel model = camera->model();
     lat.trigger_to_exposure_ns = std::max(lat.trigger_to_exposure_ns, model.trigger_to_exposure_ns);
     lat.exposure_ns = std::max(lat.exposure_ns, model.exposure_ns);
     lat.readout_ns = std::max(lat.readout_ns, model.readout_ns);
+    camera_jitter = std::max(camera_jitter, model.trigger_jitter_ns);
   }
+  lat.trigger_jitter_ns += camera_jitter;  // a late pulse and a slow camera add up
   return lat;
 }
 

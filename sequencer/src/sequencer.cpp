@@ -139,6 +139,7 @@ struct Sequencer::Impl {
   void collectFront(Take& t, Collect mode);
   void finalize(Take& t, InFlight&& s);
   void shotFailed(Take& t, const Work& w, Error e, bool retryable);
+  bool retryable(const Error& e);
   void restartTake(Take& t);
   void endTake(Take& t);
   void raisePriority();  // on the take thread
@@ -158,6 +159,8 @@ struct Sequencer::Impl {
   StopRequest stop = StopRequest::None;
   std::vector<drivers::Frame> inbox;  // bounded by options.frame_inbox
   std::atomic<bool> busy{false};
+  bool probing = false;                  // checkTrigger() is waiting for frames
+  std::vector<std::optional<TimeNs>> probe_seen;  // per camera: exposure start
 
   std::mutex control_mutex;  // serialises start/startTake/shutdown
   std::thread thread;
@@ -166,6 +169,7 @@ struct Sequencer::Impl {
   std::atomic<std::uint64_t> frames_unexpected{0};
   std::atomic<std::uint64_t> inbox_overflow{0};  // also counted as dropped by the shot that misses it
   std::atomic<std::uint64_t> shots_retaken{0};
+  std::atomic<std::uint64_t> probe_frames{0};
   mutable std::mutex counters_mutex;
   std::vector<double> last_trigger_error_us;
 
@@ -261,7 +265,13 @@ void Sequencer::Impl::onFrame(drivers::Frame&& frame) {
   drivers::Frame rejected;  // released after the lock
   {
     std::lock_guard lock(mutex);
-    if (!accepting) {
+    if (probing) {
+      probe_frames.fetch_add(1);
+      for (std::size_t c = 0; c < cameras.size(); ++c)
+        if (cameras[c]->id() == frame.camera && !probe_seen[c]) probe_seen[c] = frame.timestamp_ns;
+      rejected = std::move(frame);
+      cv.notify_all();
+    } else if (!accepting) {
       frames_unexpected.fetch_add(1);
       rejected = std::move(frame);
     } else if (inbox.size() >= options.frame_inbox) {
@@ -292,7 +302,8 @@ void Sequencer::Impl::failFrame(Take& t, InFlight& s, std::size_t cam, const cha
   drivers::Camera& camera = *cameras[cam];
   // A camera that lost its link mid-take shows it only by sending nothing:
   // ask it, so the take fails at once instead of re-shooting into the void.
-  if (!camera.linkUp() || camera.state() == drivers::DeviceState::Disconnected) {
+  // (checkLink() asks the camera now: its watchdog may not have run yet.)
+  if (camera.state() == drivers::DeviceState::Disconnected || !camera.checkLink()) {
     s.error = deviceError(camera.id(), "disconnected",
                           "Camera " + camera.id() + " is disconnected; reconnect it.");
     s.retryable = false;
@@ -393,7 +404,7 @@ bool Sequencer::Impl::prepare(Take& t) {
     ct.camera = camera;
     ct.window_ns = t.lat.trigger_jitter_ns + m.trigger_to_exposure_ns + m.exposure_ns +
                    options.timestamp_tolerance_ns;
-    ct.readout_ns = m.trigger_to_exposure_ns + m.exposure_ns + m.readout_ns;
+    ct.readout_ns = t.lat.trigger_jitter_ns + m.trigger_to_exposure_ns + m.exposure_ns + m.readout_ns;
     ct.timeout_ns = camera->timing().timeout_ns > 0 ? camera->timing().timeout_ns
                                                     : options.frame_timeout_ns;
     t.cams.push_back(ct);
@@ -427,10 +438,20 @@ bool Sequencer::Impl::prepare(Take& t) {
     }
   }
   // Start from the commanded state only if the polarizer confirms it.
+  // A read that fails for any reason but a lost link leaves the position
+  // unknown: the first shot then moves the polarizer and waits for its
+  // read-back, which is retried like any shot.
   Result<drivers::PolarizerReading> reading = rig.polarizer().read();
   if (!reading) {
-    t.failure = fromDevice(rig.polarizer(), std::move(reading).error());
-    return false;
+    Error e = fromDevice(rig.polarizer(), std::move(reading).error());
+    if (!retryable(e)) {
+      t.failure = std::move(e);
+      return false;
+    }
+    spdlog::warn("sequencer: take {}: polarizer read-back before the first shot failed ({}); "
+                 "its position is unknown, the first shot moves it",
+                 t.request.take_id, e.message);
+    return true;
   }
   if (reading->in_position && reading->target == current) t.polarizer = current;
   return true;
@@ -520,8 +541,9 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
                               : light.setPattern(spec.pattern);
   if (t.light_table && !light_ready && st) t.armed_entry = entry;
   if (!st) {
-    shotFailed(t, w, fromDevice(light, std::move(st).error()),
-               light.state() != drivers::DeviceState::Disconnected);
+    Error e = fromDevice(light, std::move(st).error());
+    const bool again = retryable(e);
+    shotFailed(t, w, std::move(e), again);
     return Shoot::Failed;
   }
   // Settling counts from when the command was accepted.
@@ -531,8 +553,9 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
     t.polarizer.reset();  // unknown until it reports in position
     st = polarizer.moveTo(spec.polarization);
     if (!st) {
-      shotFailed(t, w, fromDevice(polarizer, std::move(st).error()),
-                 polarizer.state() != drivers::DeviceState::Disconnected);
+      Error e = fromDevice(polarizer, std::move(st).error());
+      const bool again = retryable(e);
+      shotFailed(t, w, std::move(e), again);
       return Shoot::Failed;
     }
     const TimeNs moved_ns = clock.now();
@@ -557,8 +580,9 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
         "polarizer in position", StopMask::Any, options.poll_interval_ns);
     if (wake == Wake::Stop) return Shoot::Stopped;
     if (read_error) {
-      shotFailed(t, w, fromDevice(polarizer, std::move(*read_error)),
-                 polarizer.state() != drivers::DeviceState::Disconnected);
+      Error e = fromDevice(polarizer, std::move(*read_error));
+      const bool again = retryable(e);
+      shotFailed(t, w, std::move(e), again);
       return Shoot::Failed;
     }
     if (wake == Wake::Deadline) {
@@ -586,8 +610,10 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
     // A pulse may have gone out even so (a strobe whose answer was lost):
     // what a sequenced light shows next is unknown until re-armed.
     t.armed_entry.reset();
-    shotFailed(t, w, fromDevice(trigger, std::move(fired).error()),
-               trigger.state() != drivers::DeviceState::Disconnected);
+    // The error may name a camera (a software trigger whose camera is gone).
+    Error e = fromDevice(trigger, std::move(fired).error());
+    const bool again = retryable(e);
+    shotFailed(t, w, std::move(e), again);
     return Shoot::Failed;
   }
   s.trigger_ns = *fired;
@@ -602,9 +628,8 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
   }
   s.collect_deadline_ns = last_deadline;
   if (std::optional<Error> e = readBack(t, s)) {
+    s.retryable = retryable(*e);
     s.error = std::move(*e);  // reported when the shot is collected, its frames discarded
-    s.retryable = rig.light().state() != drivers::DeviceState::Disconnected &&
-                  rig.trigger().state() != drivers::DeviceState::Disconnected;
   }
   t.inflight.push_back(std::move(s));
   return Shoot::Fired;
@@ -706,6 +731,19 @@ void Sequencer::Impl::shotFailed(Take& t, const Work& w, Error e, bool retryable
   } else {
     restartTake(t);
   }
+}
+
+// Whether a failure may be re-shot: not when the device it names has lost
+// its link (asked now, so a camera named by a trigger's error is marked
+// disconnected at once instead of at the next poll).
+bool Sequencer::Impl::retryable(const Error& e) {
+  if (e.reason == "disconnected") {
+    if (drivers::Device* d = rig.find(e.device)) (void)d->linkUp();
+    return false;
+  }
+  drivers::Device* d = rig.find(e.device);
+  if (!d) return true;
+  return d->linkUp() && d->state() != drivers::DeviceState::Disconnected;
 }
 
 // RetryScope::Take: every shot again, planned from where the polarizer is.
@@ -929,6 +967,76 @@ bool Sequencer::waitIdle(TimeNs deadline) {
   return impl_->clock.waitUntil(lock, impl_->cv, deadline, [this] { return !impl_->busy.load(); });
 }
 
+bool TriggerCheck::allExposed() const {
+  if (error) return false;
+  return std::all_of(cameras.begin(), cameras.end(), [](const CameraResult& c) { return c.exposed; });
+}
+
+nlohmann::json TriggerCheck::toJson() const {
+  nlohmann::json list = nlohmann::json::array();
+  for (const CameraResult& c : cameras) {
+    nlohmann::json j = {{"id", c.id}, {"exposed", c.exposed}};
+    if (c.exposed) j["latency_ms"] = c.latency_ms;
+    list.push_back(j);
+  }
+  nlohmann::json j = {{"ok", allExposed()}, {"cameras", list}};
+  if (error) j["error"] = {{"reason", error->reason}, {"message", error->message}, {"device", error->device}};
+  return j;
+}
+
+TriggerCheck Sequencer::checkTrigger() {
+  Impl& m = *impl_;
+  TriggerCheck out;
+  {
+    std::lock_guard lock(m.mutex);
+    if (!m.started || m.busy) {
+      out.error = makeError(ErrorCode::NotAllowed, "busy",
+                            m.started ? "A take is running; the trigger check needs an idle rig."
+                                      : "The sequencer is not running.");
+      return out;
+    }
+    m.busy = true;  // no take starts meanwhile
+    m.probing = true;
+    m.probe_seen.assign(m.cameras.size(), std::nullopt);
+  }
+  // As long as a take would wait for these frames (the pulse's jitter too).
+  const Latencies lat = latenciesOf(m.rig);
+  TimeNs wait_ns = 0;
+  for (drivers::Camera* camera : m.cameras) {
+    const drivers::CameraModel model = camera->model();
+    const TimeNs timeout = camera->timing().timeout_ns > 0 ? camera->timing().timeout_ns : m.options.frame_timeout_ns;
+    wait_ns = std::max(wait_ns, lat.trigger_jitter_ns + model.trigger_to_exposure_ns + model.exposure_ns +
+                                    model.readout_ns + timeout);
+  }
+  Result<TimeNs> fired = m.rig.trigger().fire();
+  {
+    std::unique_lock lock(m.mutex);
+    if (fired) {
+      m.clock.waitUntil(lock, m.cv, *fired + wait_ns, [&] {
+        return std::all_of(m.probe_seen.begin(), m.probe_seen.end(), [](const auto& s) { return s.has_value(); });
+      });
+    } else {
+      out.error = fromDevice(m.rig.trigger(), std::move(fired).error());
+    }
+    for (std::size_t c = 0; c < m.cameras.size(); ++c) {
+      TriggerCheck::CameraResult r;
+      r.id = m.cameras[c]->id();
+      r.exposed = fired && m.probe_seen[c].has_value();
+      if (r.exposed) r.latency_ms = nsToMs(*m.probe_seen[c] - *fired);
+      out.cameras.push_back(r);
+    }
+    m.probing = false;
+    m.busy = false;
+  }
+  m.cv.notify_all();
+  for (const TriggerCheck::CameraResult& r : out.cameras)
+    if (!r.exposed && !out.error)
+      spdlog::warn("trigger check: camera {} gave no frame for a pulse of trigger {}: check its trigger wiring "
+                   "and trigger settings",
+                   r.id, m.rig.trigger().id());
+  return out;
+}
+
 Plan Sequencer::preview(const CaptureProtocol& protocol, bool keep_order) const {
   return makePlan(protocol, latenciesOf(impl_->rig), impl_->rig.polarizer().commanded(),
                   keep_order);
@@ -940,6 +1048,7 @@ SequencerCounters Sequencer::counters() const {
   c.frames_unexpected = impl_->frames_unexpected.load();
   c.inbox_overflow = impl_->inbox_overflow.load();
   c.shots_retaken = impl_->shots_retaken.load();
+  c.probe_frames = impl_->probe_frames.load();
   std::lock_guard lock(impl_->counters_mutex);
   c.trigger_error_us = impl_->last_trigger_error_us;
   return c;

@@ -159,7 +159,7 @@ class SimCamera final : public drivers::CameraBackend {
   bool disconnected() const override { return faults_.disconnected(); }
   Status injectFault(const std::string& fault, int count) override {
     Status st = faults_.arm(fault, count);
-    if (st && fault == "disconnect") cv_.notify_all();
+    if (st && (fault == "disconnect" || fault == "outage")) cv_.notify_all();
     return st;
   }
 

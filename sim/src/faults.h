@@ -11,6 +11,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "polarig/common/clock.h"
 #include "polarig/common/result.h"
 #include "polarig/drivers/device.h"
 
@@ -23,10 +24,12 @@ class FaultSet {
       : id_(std::move(device_id)), kind_(std::move(kind)), allowed_(std::move(allowed)),
         counters_(counters) {}
 
-  // "disconnect", "reconnect" and "clear" (disarm all, reconnect) ignore the count; for the others it is the
-  // number of operations affected (0 disarms).
+  // "disconnect", "reconnect" and "clear" (disarm all, reconnect) ignore the count; "outage" is a
+  // disconnect that ends by itself after `count` ms (a camera power-cycled: nothing calls recover());
+  // for the others the count is the number of operations affected (0 disarms).
   Status arm(const std::string& fault, int count) {
-    if (fault != "disconnect" && fault != "reconnect" && fault != "clear" && !allowed_.count(fault))
+    if (fault != "disconnect" && fault != "reconnect" && fault != "clear" && fault != "outage" &&
+        !allowed_.count(fault))
       return paramError("fault", "unknown_fault",
                         "fault " + fault + " does not apply to a " + kind_);
     if (count < 0) return paramError("count", "bad_count", "fault count must be >= 0");
@@ -35,11 +38,16 @@ class FaultSet {
       if (!disconnected_) applied("disconnect");
       disconnected_ = true;
     } else if (fault == "reconnect") {
-      if (disconnected_) applied("reconnect");
+      if (disconnected_ || inOutage()) applied("reconnect");
       disconnected_ = false;
+      outage_until_ns_ = 0;
     } else if (fault == "clear") {  // back to healthy: nothing armed, link up
       armed_.clear();
       disconnected_ = false;
+      outage_until_ns_ = 0;
+    } else if (fault == "outage") {
+      if (count > 0) applied("outage");
+      outage_until_ns_ = count > 0 ? SteadyClock::instance().now() + count * kMillisecond : 0;
     } else {
       armed_[fault] = count;
     }
@@ -83,7 +91,7 @@ class FaultSet {
 
   bool disconnected() const {
     std::lock_guard<std::mutex> g(mutex_);
-    return disconnected_;
+    return disconnected_ || inOutage();
   }
 
   Error disconnectedError(const std::string& op) const {
@@ -96,10 +104,13 @@ class FaultSet {
     for (const auto& [k, v] : armed_)
       if (v > 0) j[k] = v;
     if (disconnected_) j["disconnect"] = true;
+    if (inOutage()) j["outage_ms"] = (outage_until_ns_ - SteadyClock::instance().now()) / kMillisecond;
     return j;
   }
 
  private:
+  bool inOutage() const { return outage_until_ns_ > 0 && SteadyClock::instance().now() < outage_until_ns_; }
+
   void applied(const std::string& fault) {
     counters_.add("faults_applied");
     counters_.add("faults_applied_" + fault);
@@ -112,6 +123,7 @@ class FaultSet {
   mutable std::mutex mutex_;
   std::map<std::string, int> armed_;
   bool disconnected_ = false;
+  TimeNs outage_until_ns_ = 0;  // SteadyClock; 0: none
 };
 
 }  // namespace polarig::sim

@@ -2,6 +2,8 @@
 // (docs/faults.md): transient faults re-shoot the shot and the take completes;
 // a fault that outlasts the retry limit, or a lost device, fails the take with
 // a reason that names the device; the daemon lives on.
+#include <cstdio>
+
 #include "daemon_fixture.h"
 
 namespace polarig::simtest {
@@ -54,6 +56,23 @@ class FaultTest : public ::testing::Test {
     c.ok("rig.status");  // alive
   }
 
+  static std::string stateOf(Conn& c, const std::string& device) {
+    const json list = c.ok("devices.list");
+    for (const auto& d : list.at("devices"))
+      if (d.at("id") == device) return d.at("state");
+    return "(no such device)";
+  }
+  // The rig state follows device events through the service's worker: poll.
+  static std::string rigStateSoon(Conn& c, const std::string& want) {
+    std::string s;
+    for (int i = 0; i < 100; ++i) {
+      s = c.ok("rig.status").at("state");
+      if (s == want) break;
+      std::this_thread::sleep_for(milliseconds(20));
+    }
+    return s;
+  }
+
   static fs::path* dir_;
   static Daemon* daemon_;
 };
@@ -88,20 +107,70 @@ TEST_F(FaultTest, StuckBeyondTheRetryLimitFailsNamingThePolarizer) {
   expectFailedNaming("polarizer", "stuck", 50);
 }
 
-TEST_F(FaultTest, DisconnectedCameraFailsTheTakeAndReconnectRecovers) {
+TEST_F(FaultTest, PolarizerTimeoutBeforeTheFirstShotCompletes) {
+  // The read-back before the first shot times out: the position is unknown,
+  // so the first shot moves the polarizer and checks it; nothing is lost.
+  auto [r, m] = takeWith("polarizer", "timeout", 1);
+  EXPECT_EQ(r.at("status"), "complete") << r.dump();
+  EXPECT_EQ(m.at("shots").size(), 15u);
   Conn c(daemon_->socket());
-  c.ok("events.subscribe", {{"topics", {"device."}}});
-  expectFailedNaming("cam1", "disconnect", 1);
-  const json fault = c.waitEvent("device.fault", 5000);
-  EXPECT_EQ(fault.value("device", ""), "cam1");
-  json cam1;
-  const json devices = c.ok("devices.list");
-  for (const auto& d : devices.at("devices"))
-    if (d.at("id") == "cam1") cam1 = d;
-  EXPECT_EQ(cam1.at("state"), "disconnected");
-  c.ok("sim.fault", {{"device", "cam1"}, {"fault", "reconnect"}});
+  EXPECT_EQ(stateOf(c, "polarizer"), "ok");
+}
+
+TEST_F(FaultTest, DroppedPulseIsReshot) { expectCompleteWithRetake("trigger", "drop_pulse"); }
+
+// A device lost while idle is noticed without a take (the link supervisor
+// polls every back end's link), and a start is then refused naming it.
+TEST_F(FaultTest, DeviceLostWhileIdleIsNoticedAndRefusesTheStart) {
+  for (const char* device : {"cam1", "leds", "polarizer", "trigger"}) {
+    Conn c(daemon_->socket());
+    c.ok("events.subscribe", {{"topics", {"device."}}});
+    c.ok("sim.fault", {{"device", device}, {"fault", "disconnect"}});
+    const json fault = c.waitEvent("device.fault", 5000, [&](const json& e) { return e.value("device", "") == device; });
+    EXPECT_EQ(fault.value("state", ""), "disconnected") << fault.dump();
+    EXPECT_EQ(stateOf(c, device), "disconnected") << device;
+    EXPECT_EQ(rigStateSoon(c, "fault"), "fault") << device;
+    const json e = c.err("capture.start", {{"expression", "refused"}});
+    EXPECT_EQ(e.at("code"), -32002) << device << " " << e.dump();
+    EXPECT_EQ(e.at("data").value("device", ""), device) << e.dump();
+    c.ok("sim.fault", {{"device", device}, {"fault", "reconnect"}});
+    EXPECT_EQ(stateOf(c, device), "ok");
+  }
+  Conn c(daemon_->socket());
   const std::string id = c.ok("capture.start", {{"expression", "after"}}).at("take_id");
   EXPECT_EQ(c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 60}}, 70000).at("status"), "complete");
+}
+
+// A camera that goes away and comes back by itself (power-cycled: nothing
+// calls reconnect) is reconnected without a restart, and the next take completes.
+TEST_F(FaultTest, CameraOutageIsRecoveredByItself) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"device."}}});
+  const auto t0 = std::chrono::steady_clock::now();
+  c.ok("sim.fault", {{"device", "cam0"}, {"fault", "outage"}, {"count", 1000}});
+  c.waitEvent("device.fault", 5000, [](const json& e) { return e.value("device", "") == "cam0"; });
+  const auto noticed = std::chrono::steady_clock::now();
+  c.waitEvent("device.recovered", 15000, [](const json& e) { return e.value("device", "") == "cam0"; });
+  const auto back = std::chrono::steady_clock::now();
+  const auto ms = [](auto d) { return std::chrono::duration_cast<milliseconds>(d).count(); };
+  std::printf("cam0 outage of 1000 ms: noticed after %lld ms, reconnected %lld ms after it ended\n",
+              static_cast<long long>(ms(noticed - t0)), static_cast<long long>(ms(back - t0) - 1000));
+  EXPECT_EQ(stateOf(c, "cam0"), "ok");
+  const std::string id = c.ok("capture.start", {{"expression", "after-outage"}}).at("take_id");
+  EXPECT_EQ(c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 60}}, 70000).at("status"), "complete");
+}
+
+TEST_F(FaultTest, LightLostMidTakeFailsTheTakeNamingIt) {
+  Conn c(daemon_->socket());
+  c.ok("events.subscribe", {{"topics", {"shot.completed"}}});
+  const std::string id = c.ok("capture.start", {{"expression", "light-midtake"}}).at("take_id");
+  c.waitEvent("shot.completed", 10000);
+  c.ok("sim.fault", {{"device", "leds"}, {"fault", "disconnect"}});
+  const json r = c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 60}}, 70000);
+  EXPECT_EQ(r.at("status"), "failed") << r.dump();
+  ASSERT_TRUE(r.contains("error")) << r.dump();
+  EXPECT_EQ(r.at("error").at("device"), "leds");
+  EXPECT_EQ(r.at("error").at("reason"), "disconnected");
 }
 
 TEST_F(FaultTest, CameraLostMidTakeFailsAtOnceNamingIt) {
@@ -117,14 +186,28 @@ TEST_F(FaultTest, CameraLostMidTakeFailsAtOnceNamingIt) {
   EXPECT_EQ(r.at("error").at("reason"), "disconnected");
   const json m = readJson(fs::path(r.at("path").get<std::string>()) / "take.json");
   EXPECT_EQ(m.at("timing").at("shots_retaken"), 0) << "a lost link is not re-shot";
+  EXPECT_EQ(stateOf(c, "cam0"), "disconnected");
 }
 
-TEST_F(FaultTest, DisconnectedTriggerFailsTheTakeNamingIt) { expectFailedNaming("trigger", "disconnect", 1); }
-TEST_F(FaultTest, DisconnectedLightFailsTheTakeNamingIt) { expectFailedNaming("leds", "disconnect", 1); }
-TEST_F(FaultTest, DisconnectedPolarizerFailsTheTakeNamingIt) {
-  // The take starts in the polarizer's current state, so make it move.
+// devices.probe fires the trigger once: a camera that gives no frame for it
+// (here cam1 drops the one frame) is named before any take.
+TEST_F(FaultTest, DevicesProbeNamesACameraThatDoesNotExposeOnTheTrigger) {
   Conn c(daemon_->socket());
-  expectFailedNaming("polarizer", "disconnect", 1);
+  json check = c.ok("devices.probe", json::object(), 30000).at("trigger_check");
+  EXPECT_TRUE(check.at("ok").get<bool>()) << check.dump();
+  c.ok("sim.fault", {{"device", "cam1"}, {"fault", "drop_frame"}, {"count", 1}});
+  const std::uint64_t unexpected = c.ok("rig.status").at("counters").at("frames_unexpected");
+  check = c.ok("devices.probe", json::object(), 30000).at("trigger_check");
+  EXPECT_FALSE(check.at("ok").get<bool>()) << check.dump();
+  ASSERT_EQ(check.at("cameras").size(), 2u) << check.dump();
+  EXPECT_EQ(check.at("cameras")[0].at("id"), "cam0");
+  EXPECT_TRUE(check.at("cameras")[0].at("exposed").get<bool>()) << check.dump();
+  EXPECT_GE(check.at("cameras")[0].at("latency_ms").get<double>(), 0.0) << check.dump();
+  EXPECT_EQ(check.at("cameras")[1].at("id"), "cam1");
+  EXPECT_FALSE(check.at("cameras")[1].at("exposed").get<bool>()) << check.dump();
+  const json counters = c.ok("rig.status").at("counters");
+  EXPECT_EQ(counters.at("frames_unexpected"), unexpected) << "the check's frames are not unexpected";
+  EXPECT_GE(counters.at("probe_frames").get<int>(), 3);
 }
 
 TEST_F(FaultTest, BadFaultRequestsGetTheDocumentedErrors) {

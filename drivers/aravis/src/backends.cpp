@@ -4,6 +4,8 @@
 #include <arv.h>
 
 #include <memory>
+#include <optional>
+#include <vector>
 
 #include "polarig/drivers/aravis/action.h"
 #include "polarig/drivers/aravis/camera.h"
@@ -23,25 +25,42 @@ class SoftwareTrigger final : public TriggerBackend {
     return {{"model", "Aravis software trigger"}, {"cameras", params_.cameras}};
   }
   nlohmann::json counters() const override { return counters_.toJson(); }
+  // All writes are handed over first, then awaited: the cameras write at
+  // once (one GVCP round trip for all, not one each), and a camera that is
+  // gone is named in the error (reason `disconnected`, device = the camera)
+  // after one link check instead of stalling the take in Aravis's retries.
   Result<TimeNs> fire() override {
-    TimeNs first = 0;
+    std::optional<Error> failure;
+    const auto fail = [&](const std::string& cam, Error e) {
+      if (failure) return;
+      e.message = id_ + ": cannot trigger " + cam + ": " + e.message;
+      if (e.device.empty()) e.device = cam;
+      failure = std::move(e);
+    };
+    std::vector<const std::string*> begun;
     for (const auto& cam : params_.cameras) {
+      Status st = withOpenCamera(cam, [&](AravisCamera& c) { return c.beginSoftwareTrigger(); });
+      if (!st) {
+        fail(cam, std::move(st).error());
+        break;
+      }
+      begun.push_back(&cam);
+    }
+    TimeNs first = 0;
+    for (const std::string* cam : begun) {  // every begun write is awaited, even after a failure
       TimeNs t = 0;
-      Status st = withOpenCamera(cam, [&](AravisCamera& c) -> Status {
-        auto r = c.softwareTrigger();
+      Status st = withOpenCamera(*cam, [&](AravisCamera& c) -> Status {
+        auto r = c.awaitSoftwareTrigger();
         if (!r) return std::move(r).error();
         t = r.value();
         return {};
       });
-      if (!st) {
-        counters_.add("fire_failures");
-        Error e = std::move(st).error();
-        e.message = id_ + ": cannot trigger " + cam + ": " + e.message;
-        e.reason = e.reason == "disconnected" ? "camera_unavailable" : e.reason;
-        e.device = id_;
-        return e;
-      }
-      if (first == 0) first = t;
+      if (!st) fail(*cam, std::move(st).error());
+      else if (first == 0 || t < first) first = t;
+    }
+    if (failure) {
+      counters_.add("fire_failures");
+      return std::move(*failure);
     }
     counters_.add("pulses");
     return first;

@@ -153,6 +153,8 @@ struct AravisCamera::Impl {
   // Timestamp mapping: host_mono = camera_ns + latch_offset (latch), or
   // camera_ns - (realtime - mono) (host_realtime), or system timestamp.
   TimestampSource ts_live = TimestampSource::System;
+  TimeNs system_shift_ns = 0;                       // added to "system" timestamps (trigger check)
+  nlohmann::json trigger_check;                     // what the trigger check measured (info)
   TimeNs latch_offset_ns = 0;
   TimeNs latch_rtt_ns = 0;
 
@@ -167,6 +169,21 @@ struct AravisCamera::Impl {
   std::uint64_t sequence = 0;
   std::atomic<TimeNs> next_wake_ns{0};
   std::atomic<int> wakes_left{0};
+
+  // Software trigger writes (beginSoftwareTrigger / awaitSoftwareTrigger).
+  std::mutex trig_mutex;
+  std::condition_variable trig_cv;
+  std::thread trig_thread;
+  bool trig_stop = false;
+  std::uint64_t trig_requested = 0;  // writes asked for
+  std::uint64_t trig_done = 0;       // writes finished (trig_result is the last one's)
+  Result<TimeNs> trig_result = TimeNs{0};
+  TimeNs trig_begun_ns = 0;
+
+  // Active link checks from other threads (probeLink, a stuck trigger
+  // write); the watchdog has its own probe.
+  std::mutex check_mutex;
+  GvcpProbe check_link;
 
   // Watchdog.
   std::mutex wd_mutex;
@@ -237,6 +254,7 @@ struct AravisCamera::Impl {
     if (Status st = configure(); !st) return st;
     if (Status st = verify(); !st) return st;
     if (Status st = syncTimestamps(); !st) return st;
+    if (Status st = checkSoftwareTrigger(); !st) return st;
     if (Status st = createStream(); !st) return st;
     lost = false;
     buildInfo(name.value());
@@ -464,18 +482,120 @@ struct AravisCamera::Impl {
       return err.toError(id, "cannot create the stream");
     }
     if (is_gv) {
-      g_object_set(stream.get(), "socket-buffer", static_cast<int>(ARV_GV_STREAM_SOCKET_BUFFER_FIXED),
-                   "socket-buffer-size", static_cast<gint>(params.socket_buffer_bytes), "packet-resend",
-                   static_cast<int>(params.packet_resend ? ARV_GV_STREAM_PACKET_RESEND_ALWAYS
-                                                         : ARV_GV_STREAM_PACKET_RESEND_NEVER),
-                   "packet-timeout", static_cast<guint>(params.packet_timeout_ms * 1000), "frame-retention",
-                   static_cast<guint>(params.frame_retention_ms * 1000), static_cast<char*>(nullptr));
+      setStreamOptions(stream.get());
       applySocketBufferNow();
     }
     payload = arv_camera_get_payload(camera.get(), err.out());
     if (err.failed()) return err.toError(id, "cannot read PayloadSize");
     for (int i = 0; i < params.stream_buffers; ++i)
       arv_stream_push_buffer(stream.get(), arv_buffer_new_allocate(payload));
+    return {};
+  }
+
+  void setStreamOptions(ArvStream* s) const {
+      g_object_set(s, "socket-buffer", static_cast<int>(ARV_GV_STREAM_SOCKET_BUFFER_FIXED),
+                   "socket-buffer-size", static_cast<gint>(params.socket_buffer_bytes), "packet-resend",
+                   static_cast<int>(params.packet_resend ? ARV_GV_STREAM_PACKET_RESEND_ALWAYS
+                                                         : ARV_GV_STREAM_PACKET_RESEND_NEVER),
+                   "packet-timeout", static_cast<guint>(params.packet_timeout_ms * 1000), "frame-retention",
+                   static_cast<guint>(params.frame_retention_ms * 1000), static_cast<char*>(nullptr));
+  }
+
+  // Software trigger: the back end can fire the camera itself, so it is
+  // measured at every connect with trigger_check_frames triggers, each waited
+  // for, on a stream of its own (its frames reach no sink and no counter but
+  // trigger_check_frames). A camera that exposes on none fails the open
+  // (`no_exposure`). `auto` timestamps without a latch learn whether the
+  // camera clock reads the host's CLOCK_REALTIME (PTP to the host's clock, or
+  // a software camera). The latest trigger-to-exposure seen, doubled (a few
+  // samples underestimate the worst), becomes the camera's trigger jitter,
+  // which the planner spaces shots by: a real camera answers a software
+  // trigger in microseconds, so this costs it nothing.
+  Status checkSoftwareTrigger() {
+    trigger_check = nlohmann::json();
+    system_shift_ns = 0;
+    model.trigger_jitter_ns = 0;
+    if (params.trigger != TriggerMode::Software || params.trigger_check_frames == 0) return {};
+    ArvCamera* cam = camera.get();
+    GErr err;
+    GRef<ArvStream> s(arv_camera_create_stream(cam, nullptr, nullptr, err.out()));
+    if (!s || err.failed()) return err.toError(id, "cannot create the stream for the trigger check");
+    if (is_gv) setStreamOptions(s.get());
+    const std::size_t bytes = arv_camera_get_payload(cam, err.out());
+    if (err.failed()) return err.toError(id, "cannot read PayloadSize");
+    for (int i = 0; i < 4; ++i) arv_stream_push_buffer(s.get(), arv_buffer_new_allocate(bytes));
+    arv_camera_start_acquisition(cam, err.out());
+    if (err.failed()) return err.toError(id, "cannot start acquisition for the trigger check");
+    struct Sample {
+      TimeNs trigger_mono, trigger_real, camera_ns;
+    };
+    std::vector<Sample> samples;
+    std::vector<TimeNs> latency;
+    bool realtime_clock = true;
+    Status failure;
+    for (int i = 0; i < params.trigger_check_frames && failure; ++i) {
+      const TimeNs offset = realtimeOffset();
+      const TimeNs t = monoNow();
+      arv_camera_software_trigger(cam, err.out());
+      if (err.failed()) {
+        failure = err.toError(id, "software trigger failed during the trigger check");
+        break;
+      }
+      // Waited for as a take waits (the fake-camera wait bug: wake reads),
+      // then up to 1 s, far beyond any trigger poll.
+      ArvBuffer* b = nullptr;
+      const TimeNs due = t + model.trigger_to_exposure_ns + model.exposure_ns + model.readout_ns;
+      for (int w = 1; !b && params.wake_after_ns > 0 && w <= kMaxWakeReads; ++w) {
+        const TimeNs left = due + w * params.wake_after_ns - monoNow();
+        b = arv_stream_timeout_pop_buffer(s.get(), static_cast<guint64>(std::max<TimeNs>(left, 0) / kMicrosecond));
+        guint32 v = 0;
+        if (!b && is_gv) arv_device_read_register(device, kBootstrapHeartbeatTimeout, &v, nullptr);
+      }
+      if (!b) b = arv_stream_timeout_pop_buffer(s.get(), 1000000);
+      if (!b) continue;
+      const TimeNs received = monoNow();
+      if (arv_buffer_get_status(b) == ARV_BUFFER_STATUS_SUCCESS) {
+        const auto cam_ns = static_cast<TimeNs>(arv_buffer_get_timestamp(b));
+        const TimeNs real_delay = cam_ns - (t + offset);
+        if (real_delay < -kMillisecond || real_delay > kSecond) realtime_clock = false;
+        samples.push_back({t, t + offset, cam_ns});
+        latency.push_back(exposureStart(b, received) - t);
+      }
+      arv_stream_push_buffer(s.get(), b);
+    }
+    arv_camera_stop_acquisition(cam, nullptr);
+    if (!failure) return failure;
+    counters.add("trigger_check_frames", samples.size());
+    if (samples.empty())
+      return deviceError(id, "no_exposure",
+                         id + ": the camera sent no frame for any of " + std::to_string(params.trigger_check_frames) +
+                             " software triggers (1 s each): it does not expose on TriggerSoftware");
+    if (params.timestamp == TimestampSource::Auto && ts_live == TimestampSource::System && realtime_clock) {
+      ts_live = TimestampSource::HostRealtime;
+      latency.clear();
+      for (const Sample& x : samples)
+        latency.push_back(x.camera_ns - x.trigger_real);
+    }
+    auto [lo, hi] = std::minmax_element(latency.begin(), latency.end());
+    TimeNs lmin = *lo, lmax = *hi;
+    if (ts_live == TimestampSource::System && lmin < kMillisecond) {
+      // Receive time less exposure and readout came out before the trigger:
+      // readout_ms overstates the transfer. Shift so the fastest frame
+      // starts 1 ms after its trigger (the window is what it must land in).
+      system_shift_ns = kMillisecond - lmin;
+      lmax += system_shift_ns;
+      lmin = kMillisecond;
+    }
+    model.trigger_jitter_ns = 2 * std::max<TimeNs>(0, lmax - model.trigger_to_exposure_ns);
+    trigger_check = {{"frames", samples.size()},
+                     {"triggers", params.trigger_check_frames},
+                     {"latency_ms", {{"min", nsToMs(lmin)}, {"max", nsToMs(lmax)}}},
+                     {"jitter_ms", nsToMs(model.trigger_jitter_ns)}};
+    if (system_shift_ns > 0) trigger_check["system_shift_ms"] = nsToMs(system_shift_ns);
+    if (model.trigger_jitter_ns > 5 * kMillisecond)
+      spdlog::warn("aravis camera {}: software trigger to exposure took up to {:.1f} ms ({} of {} triggers): "
+                   "shots are spaced {:.1f} ms further apart for it",
+                   id, nsToMs(lmax), samples.size(), params.trigger_check_frames, nsToMs(model.trigger_jitter_ns));
     return {};
   }
 
@@ -546,6 +666,10 @@ struct AravisCamera::Impl {
     if (ts_live == TimestampSource::Latch) info["timestamp"]["latch_rtt_us"] = nsToMs(latch_rtt_ns) * 1000.0;
     if (params.timestamp == TimestampSource::Auto && ts_live == TimestampSource::System)
       info["timestamp"]["why"] = "camera has no timestamp latch: host receive time minus exposure and readout";
+    if (params.timestamp == TimestampSource::Auto && ts_live == TimestampSource::HostRealtime)
+      info["timestamp"]["why"] = "no timestamp latch, and the trigger check found the camera clock reading the "
+                                 "host's CLOCK_REALTIME";
+    if (!trigger_check.is_null()) info["trigger"]["check"] = trigger_check;
     if (is_gv) {
       info["packet_size"] = params.packet_size;
       info["socket_buffer"] = {{"mode", "fixed"},
@@ -597,6 +721,65 @@ struct AravisCamera::Impl {
     GErr err;
     (void)arv_camera_get_integer(camera.get(), "Width", err.out());
     return !err.failed();
+  }
+
+  // True when the camera answers a link check now (bounded:
+  // probe_retries x probe_timeout_ms).
+  bool checkLinkNow() {
+    std::lock_guard<std::mutex> g(check_mutex);
+    if (probe_link.hasTarget()) {
+      if (check_link.target() != probe_link.target()) check_link.setTarget(probe_link.target());
+      return check_link.alive(params.probe_timeout_ms, params.probe_retries);
+    }
+    return probe();
+  }
+
+  // --- software trigger thread ---------------------------------------------
+  void startTriggerThread() {
+    std::lock_guard<std::mutex> g(trig_mutex);
+    if (trig_thread.joinable()) return;
+    trig_stop = false;
+    trig_thread = std::thread([this] { triggerWriter(); });
+  }
+  void stopTriggerThread() {
+    {
+      std::lock_guard<std::mutex> g(trig_mutex);
+      trig_stop = true;
+    }
+    trig_cv.notify_all();
+    if (trig_thread.joinable()) trig_thread.join();  // bounded by one Aravis write
+  }
+  void triggerWriter() {
+    std::unique_lock<std::mutex> lk(trig_mutex);
+    for (;;) {
+      trig_cv.wait(lk, [&] { return trig_stop || trig_requested > trig_done; });
+      if (trig_stop) break;
+      const std::uint64_t gen = trig_requested;
+      lk.unlock();
+      Result<TimeNs> r = writeSoftwareTrigger();
+      lk.lock();
+      trig_done = gen;
+      trig_result = std::move(r);
+      trig_cv.notify_all();
+    }
+  }
+  Result<TimeNs> writeSoftwareTrigger() {
+    std::shared_lock<std::shared_mutex> h(handle_mutex);
+    if (!camera) return deviceError(id, "not_open", id + ": camera is not open");
+    GErr err;
+    const TimeNs t = monoNow();
+    arv_camera_software_trigger(camera.get(), err.out());
+    if (err.failed()) {
+      if (err.linkLost() && !lost.exchange(true))
+        spdlog::warn("aravis camera {}: software trigger failed: link lost", id);
+      return err.toError(id, "software trigger failed");
+    }
+    counters.add("software_triggers");
+    if (params.wake_after_ns > 0) {
+      wakes_left = kMaxWakeReads;
+      next_wake_ns = t + model.trigger_to_exposure_ns + model.exposure_ns + model.readout_ns + params.wake_after_ns;
+    }
+    return t;
   }
 
   // --- acquisition -----------------------------------------------------------
@@ -731,7 +914,7 @@ struct AravisCamera::Impl {
     // frame completes), less the time the camera needed to get it there.
     TimeNs sys = static_cast<TimeNs>(arv_buffer_get_system_timestamp(buf));
     sys = sys > 0 ? sys - realtimeOffset() : received;
-    return sys - model.exposure_ns - model.readout_ns;
+    return sys - model.exposure_ns - model.readout_ns + system_shift_ns;
   }
 
   std::map<std::string, std::uint64_t> streamStats() const {
@@ -766,6 +949,7 @@ Status AravisCamera::open() {
     }
   }
   m.startWatchdog();
+  if (m.params.trigger == TriggerMode::Software) m.startTriggerThread();
   std::lock_guard<std::mutex> g(registryMutex());
   registry()[m.id] = this;
   return {};
@@ -780,6 +964,7 @@ void AravisCamera::close() {
   }
   stop();
   m.stopWatchdog();
+  m.stopTriggerThread();
   std::unique_lock<std::shared_mutex> h(m.handle_mutex);
   m.stream_stats_closed = m.streamStats();
   m.disconnect();
@@ -887,29 +1072,65 @@ void AravisCamera::stop() {
   m.pool.reset();
 }
 
-Result<TimeNs> AravisCamera::softwareTrigger() {
+Status AravisCamera::beginSoftwareTrigger() {
   Impl& m = *impl_;
   if (m.lost) return deviceError(m.id, "disconnected", m.id + ": camera link is lost");
-  std::shared_lock<std::shared_mutex> h(m.handle_mutex);
-  if (!m.camera) return deviceError(m.id, "not_open", m.id + ": camera is not open");
   if (m.params.trigger != TriggerMode::Software)
     return deviceError(m.id, "wrong_trigger_mode",
                        m.id + ": software trigger on a camera configured for trigger \"" + toString(m.params.trigger) +
                            "\"");
-  GErr err;
-  const TimeNs t = monoNow();
-  arv_camera_software_trigger(m.camera.get(), err.out());
-  if (err.failed()) {
-    if (err.linkLost()) m.lost = true;
-    return err.toError(m.id, "software trigger failed");
+  std::lock_guard<std::mutex> g(m.trig_mutex);
+  if (!m.trig_thread.joinable()) return deviceError(m.id, "not_open", m.id + ": camera is not open");
+  if (m.trig_requested != m.trig_done)
+    return deviceError(m.id, "busy", m.id + ": the previous software trigger is still unanswered");
+  ++m.trig_requested;
+  m.trig_begun_ns = monoNow();
+  m.trig_cv.notify_all();
+  return {};
+}
+
+Result<TimeNs> AravisCamera::awaitSoftwareTrigger() {
+  Impl& m = *impl_;
+  std::unique_lock<std::mutex> lk(m.trig_mutex);
+  const auto done = [&] { return m.trig_done == m.trig_requested; };
+  const auto check_after = std::chrono::milliseconds(m.params.probe_timeout_ms);
+  if (!m.trig_cv.wait_for(lk, check_after, done)) {
+    // Slow to answer: is anybody there? (The write itself cannot be cut
+    // short; the trigger thread finishes it, and recover() waits for it.)
+    lk.unlock();
+    const bool alive = m.checkLinkNow();
+    lk.lock();
+    if (!done()) {
+      if (!alive) {
+        m.counters.add("trigger_link_checks_failed");
+        if (!m.lost.exchange(true))
+          spdlog::warn("aravis camera {}: software trigger unanswered and no answer to a link check: link lost", m.id);
+        return deviceError(m.id, "disconnected",
+                           m.id + ": no answer to the software trigger within " +
+                               std::to_string(m.params.probe_timeout_ms) + " ms nor to " +
+                               std::to_string(m.params.probe_retries) + " link checks: the camera is gone");
+      }
+      m.counters.add("trigger_writes_slow");
+      // Alive: Aravis's own retries end the write (about 2.5 s at most).
+      if (!m.trig_cv.wait_for(lk, std::chrono::seconds(5), done))
+        return deviceError(m.id, "timeout", m.id + ": software trigger write did not finish in 5 s");
+    }
   }
-  m.counters.add("software_triggers");
-  if (m.params.wake_after_ns > 0) {
-    m.wakes_left = kMaxWakeReads;
-    m.next_wake_ns = t + m.model.trigger_to_exposure_ns + m.model.exposure_ns + m.model.readout_ns +
-                     m.params.wake_after_ns;
-  }
-  return t;
+  return m.trig_result;
+}
+
+Result<TimeNs> AravisCamera::softwareTrigger() {
+  if (Status st = beginSoftwareTrigger(); !st) return std::move(st).error();
+  return awaitSoftwareTrigger();
+}
+
+bool AravisCamera::probeLink() {
+  Impl& m = *impl_;
+  if (m.lost) return false;
+  if (m.checkLinkNow()) return true;
+  m.counters.add("link_checks_failed");
+  if (!m.lost.exchange(true)) spdlog::warn("aravis camera {}: no answer to a link check: link lost", m.id);
+  return false;
 }
 
 Status withOpenCamera(const std::string& id, const std::function<Status(AravisCamera&)>& fn) {

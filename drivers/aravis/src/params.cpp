@@ -136,7 +136,7 @@ Result<AravisCameraParams> parseCameraParams(const DeviceConfig& c) {
                "action_source", "device_key", "group_key", "group_mask", "packet_size",
                "socket_buffer_bytes", "packet_resend", "packet_timeout_ms", "frame_retention_ms",
                "heartbeat_timeout_ms", "watchdog_ms", "probe_timeout_ms", "probe_retries", "stream_buffers", "timestamp", "latch_tries",
-               "trigger_to_exposure_ms", "readout_ms", "wake_after_ms"});
+               "trigger_to_exposure_ms", "readout_ms", "wake_after_ms", "trigger_check_frames"});
   if (Status st = r.checkShape(); !st) return std::move(st).error();
   AravisCameraParams p;
   p.where = c.where;
@@ -166,7 +166,8 @@ Result<AravisCameraParams> parseCameraParams(const DeviceConfig& c) {
         r.text("timestamp", timestamp, {"auto", "latch", "host_realtime", "system"}),
         r.integer("latch_tries", 1, 100, p.latch_tries),
         r.millis("trigger_to_exposure_ms", 0, 1000, p.trigger_to_exposure_ns),
-        r.millis("readout_ms", 0, 10000, p.readout_ns), r.millis("wake_after_ms", 0, 1000, p.wake_after_ns)})
+        r.millis("readout_ms", 0, 10000, p.readout_ns), r.millis("wake_after_ms", 0, 1000, p.wake_after_ns),
+        r.integer("trigger_check_frames", 0, 100, p.trigger_check_frames)})
     if (!st) return std::move(st).error();
 
   if (p.device.empty() == p.serial.empty())

@@ -72,8 +72,13 @@ class V4l2Camera final : public CameraBackend {
   }
 
   // Reopens (the node may have come back after an unplug), negotiates again
-  // and checks it is the same camera as before.
+  // and checks it is the same camera as before. A camera that was streaming
+  // streams again into the same sink: whoever started it (the sequencer, once
+  // at start-up) never has to know it went away.
   Status recover() override {
+    FrameSink sink = sink_;
+    std::shared_ptr<BufferPool> pool = pool_;
+    const bool was_streaming = thread_.joinable();
     stop();
     closeDevice();
     disconnected_ = false;
@@ -92,6 +97,7 @@ class V4l2Camera final : public CameraBackend {
     }
     counters_.add("reopens");
     if (bus_token_ == 0) bus_token_ = bus_->subscribe([this](TimeNs t) { onPulse(t); });
+    if (was_streaming && sink) return start(std::move(sink), std::move(pool));
     return {};
   }
 

@@ -60,3 +60,17 @@ target_link_libraries(polarig_aravis_real_camera_tests PRIVATE polarig_backend_a
 target_include_directories(polarig_aravis_real_camera_tests SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
 add_test(NAME AravisRealCamera COMMAND polarig_aravis_real_camera_tests)
 set_tests_properties(AravisRealCamera PROPERTIES LABELS "aravis;hil" SKIP_RETURN_CODE 77 TIMEOUT 60)
+
+# A camera that goes away: two arv-fake-gv-camera-0.8 processes as the
+# cameras of a real polarigd, killed mid-take and idle and started again
+# (exit 77 = skipped: tool or network namespace missing). Label hil: it runs
+# outside processes on the network like a stage does.
+add_executable(polarig_aravis_camera_loss_tests camera_loss_test.cpp private_loopback.cpp)
+target_link_libraries(polarig_aravis_camera_loss_tests PRIVATE polarig_backend_aravis polarig_client
+  nlohmann_json::nlohmann_json GTest::gtest polarig_warnings)
+target_include_directories(polarig_aravis_camera_loss_tests PRIVATE ${PROJECT_SOURCE_DIR}/tests/sim
+  ${PROJECT_SOURCE_DIR}/drivers/aravis/src)
+target_compile_definitions(polarig_aravis_camera_loss_tests PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>")
+add_dependencies(polarig_aravis_camera_loss_tests polarigd)
+add_test(NAME AravisCameraLoss COMMAND polarig_aravis_camera_loss_tests)
+set_tests_properties(AravisCameraLoss PROPERTIES LABELS "aravis;hil" SKIP_RETURN_CODE 77 TIMEOUT 180 RUN_SERIAL TRUE)

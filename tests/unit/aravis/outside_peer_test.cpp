@@ -133,7 +133,13 @@ TEST(OutsidePeer, CleanLinkEveryTriggerGivesAFrame) {
   AravisCam a = openPeer(reg, "peer1", peerParams("127.0.0.41"));
   ASSERT_TRUE(a.cam && a.cam->state() == drivers::DeviceState::Ok) << "peer did not answer";
   EXPECT_EQ(a.backend->info().at("serial"), "PEER1");
-  EXPECT_EQ(a.backend->info().at("timestamp").at("source"), "system");
+  // No latch, but the trigger check at open finds the tool stamping frames
+  // with the host's CLOCK_REALTIME, and measures its 25 Hz trigger poll.
+  EXPECT_EQ(a.backend->info().at("timestamp").at("source"), "host_realtime") << a.backend->info().dump();
+  const nlohmann::json check = a.backend->info().at("trigger").at("check");
+  EXPECT_GE(check.at("frames").get<int>(), 6) << check.dump();
+  EXPECT_GT(check.at("jitter_ms").get<double>(), 1.0) << "the tool services triggers every 40 ms: " << check.dump();
+  std::printf("outside peer trigger check: %s\n", check.dump().c_str());
   const PeerRun r = triggerMany(*a.cam, *a.backend, 10);
   std::printf("outside peer, clean: %zu ok, %zu corrupt of %d; median trigger to frame %.1f ms; counters %s\n", r.ok,
               r.corrupt, r.triggers, r.median_ms, r.counters.dump().c_str());

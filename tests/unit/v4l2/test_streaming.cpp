@@ -363,8 +363,8 @@ TEST(V4l2Faults, UnplugGoesDisconnectedAndRecoverBringsItBack) {
   // Re-negotiated on the fresh device.
   EXPECT_EQ(r.io->stats(test::kDev).exposure_auto, V4L2_EXPOSURE_MANUAL);
   EXPECT_EQ(r.io->stats(test::kDev).fourcc, static_cast<std::uint32_t>(V4L2_PIX_FMT_GREY));
+  // It was streaming: it streams again by itself, into the same sink.
   r.takeFrames();
-  ASSERT_TRUE(r.start().ok());
   r.pulses(2);
   ASSERT_TRUE(r.waitFrames(2));
 }

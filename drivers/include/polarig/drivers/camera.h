@@ -32,6 +32,10 @@ struct CameraModel {
   int black_level = 0;
   CameraCalibration calibration;
   TimeNs trigger_to_exposure_ns = 0;  // pulse to start of exposure
+  // How much later than that an exposure may start (a camera that services
+  // software triggers on a poll, e.g. every 40 ms). The planner adds it to the
+  // shot spacing and the frame window, like a trigger's latency_ms.
+  TimeNs trigger_jitter_ns = 0;
   TimeNs exposure_ns = 5 * kMillisecond;
   TimeNs readout_ns = 10 * kMillisecond;  // end of exposure to frame in host memory
 

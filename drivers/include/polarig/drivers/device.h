@@ -66,8 +66,14 @@ class BackendBase {
   virtual nlohmann::json counters() const { return nlohmann::json::object(); }
   // Fault injection: only simulated back ends support it.
   virtual Status injectFault(const std::string& fault, int count);
-  // True when the back end reports a lost link (checked after failures).
+  // True when the back end reports a lost link (checked after failures and
+  // polled by the LinkSupervisor): must be cheap and must not block.
   virtual bool disconnected() const { return false; }
+  // An active check of the link, bounded in time (a GigE camera: one GVCP
+  // read with its retries). Asked when a frame goes missing, where waiting
+  // for a periodic watchdog would let the take re-shoot into a dead link.
+  // True: the link answers.
+  virtual bool probeLink() { return !disconnected(); }
 };
 
 // Called by a device when its state changes: (device id, new state, reason).
@@ -96,6 +102,8 @@ class Device {
   // Asks the back end whether its link is up; a lost link moves the device to
   // Disconnected. (A camera's lost stream shows only as frames that stop.)
   bool linkUp();
+  // Like linkUp(), but asks the back end to check actively (probeLink()).
+  bool checkLink();
 
   // {id, kind, backend, state, info, counters} as devices.list returns it.
   nlohmann::json describe() const;

@@ -25,7 +25,8 @@ struct Latencies {
   TimeNs readout_ns = 0;
   // How late a pulse may reach the cameras after fire() returns (the
   // trigger's latency_ms: 0 for GPIO-class lines, a few ms for a pulse sent
-  // as a Modbus write). Added to the shot spacing and the frame window.
+  // as a Modbus write), plus the largest camera trigger_jitter_ns. Added to
+  // the shot spacing and the frame window.
   TimeNs trigger_jitter_ns = 0;
 };
 

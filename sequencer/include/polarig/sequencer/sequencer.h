@@ -102,7 +102,23 @@ struct SequencerCounters {
   std::uint64_t frames_unexpected = 0;  // arrived outside any shot
   std::uint64_t inbox_overflow = 0;     // frames the full inbox refused
   std::uint64_t shots_retaken = 0;
+  std::uint64_t probe_frames = 0;       // frames of checkTrigger() pulses
   std::vector<double> trigger_error_us; // last take: actual - deadline per shot
+};
+
+// What one trigger pulse fired while idle reached: a camera that does not
+// expose on the rig's trigger (a line not wired, the wrong trigger_line, a
+// trigger mode the camera ignores) shows here before a take.
+struct TriggerCheck {
+  std::optional<Error> error;  // the check could not run (busy) or fire() failed
+  struct CameraResult {
+    std::string id;
+    bool exposed = false;
+    double latency_ms = 0;     // exposure start - pulse (frame timestamp)
+  };
+  std::vector<CameraResult> cameras;  // rig camera order
+  bool allExposed() const;
+  nlohmann::json toJson() const;  // {ok, error?, cameras: [{id, exposed, latency_ms?}]}
 };
 
 class Sequencer {
@@ -124,6 +140,11 @@ class Sequencer {
   bool busy() const;
   // Blocks until no take runs, or the deadline (clock time) passes.
   bool waitIdle(TimeNs deadline);
+
+  // Fires the trigger once, while no take runs (a take cannot start
+  // meanwhile), and waits for each camera's frame up to its frame deadline.
+  // Its frames are counted in probe_frames, not as unexpected.
+  TriggerCheck checkTrigger();
 
   Plan preview(const CaptureProtocol& protocol, bool keep_order = false) const;
   SequencerCounters counters() const;

@@ -25,14 +25,22 @@ class AravisCamera final : public CameraBackend {
   nlohmann::json info() const override;
   nlohmann::json counters() const override;
   bool disconnected() const override;
+  bool probeLink() override;
 
   CameraModel model() const override;
   Status start(FrameSink sink, std::shared_ptr<BufferPool> pool) override;
   void stop() override;
 
-  // One software-trigger register write (TriggerSoftware). Returns the host
-  // monotonic time just before the write.
-  Result<TimeNs> softwareTrigger();
+  // One software-trigger register write (TriggerSoftware), done by the
+  // camera's trigger thread so that several cameras write at once and a
+  // camera that stopped answering costs a link check, not Aravis's 2.5 s of
+  // GVCP retries. begin hands the write over; await waits for it and returns
+  // the host monotonic time just before the write. A write unanswered after
+  // probe_timeout_ms gets a link check: no answer there, the link is lost
+  // (`disconnected`); an answer, the write is waited for (Aravis bounds it).
+  Status beginSoftwareTrigger();
+  Result<TimeNs> awaitSoftwareTrigger();
+  Result<TimeNs> softwareTrigger();  // begin + await
   const std::string& id() const;
 
   struct Impl;

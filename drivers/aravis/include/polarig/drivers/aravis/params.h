@@ -70,6 +70,10 @@ struct AravisCameraParams {
   // The fake-camera wait bug: if no frame this long after a frame was due
   // (software trigger only), read a register and wait again. 0: off.
   TimeNs wake_after_ns = 5 * kMillisecond;
+  // Software trigger only: at open and recover, this many triggers, each
+  // waited for, measure the camera (docs/backends/aravis.md "Trigger check").
+  // 0: off (the trigger jitter is then 0 and `auto` cannot find a REALTIME clock).
+  int trigger_check_frames = 8;
 };
 
 // Errors are InvalidParams naming `c.where + ".params.<field>"`.
