@@ -76,10 +76,11 @@ class V4l2Camera final : public CameraBackend {
   // streams again into the same sink: whoever started it (the sequencer, once
   // at start-up) never has to know it went away.
   Status recover() override {
-    FrameSink sink = sink_;
-    std::shared_ptr<BufferPool> pool = pool_;
-    const bool was_streaming = thread_.joinable();
-    stop();
+    if (thread_.joinable()) {  // kept across failed recovers, until stop() or close()
+      resume_sink_ = sink_;
+      resume_pool_ = pool_;
+    }
+    stopStreaming();
     closeDevice();
     disconnected_ = false;
     const std::string old_card = card_, old_bus = bus_info_;
@@ -97,7 +98,11 @@ class V4l2Camera final : public CameraBackend {
     }
     counters_.add("reopens");
     if (bus_token_ == 0) bus_token_ = bus_->subscribe([this](TimeNs t) { onPulse(t); });
-    if (was_streaming && sink) return start(std::move(sink), std::move(pool));
+    if (resume_sink_) {
+      FrameSink sink = std::move(resume_sink_);
+      resume_sink_ = nullptr;
+      return start(std::move(sink), std::move(resume_pool_));
+    }
     return {};
   }
 
@@ -169,6 +174,13 @@ class V4l2Camera final : public CameraBackend {
   }
 
   void stop() override {
+    resume_sink_ = nullptr;
+    resume_pool_.reset();
+    stopStreaming();
+  }
+
+ private:
+  void stopStreaming() {
     if (!thread_.joinable()) return;
     {
       std::lock_guard<std::mutex> g(pulse_mutex_);
@@ -778,6 +790,8 @@ class V4l2Camera final : public CameraBackend {
   TimeNs exposure_ns_ = 0;
   bool exposure_known_ = false;
   std::atomic<bool> disconnected_{false};
+  FrameSink resume_sink_;  // streaming when the link was lost: restarted by recover()
+  std::shared_ptr<BufferPool> resume_pool_;
 
   // Acquisition.
   std::thread thread_;
