@@ -12,6 +12,13 @@ endif()
 option(POLARIG_WERROR "Treat warnings as errors" ON)
 option(POLARIG_BUILD_TESTS "Build the tests" ON)
 option(POLARIG_BUILD_BENCH "Build the benchmarks" ON)
+# libFuzzer targets (tests/fuzz/, preset "fuzz"); needs clang. Without it the
+# fuzz corpora are still replayed as CTest cases.
+option(POLARIG_FUZZ "Build the libFuzzer targets (clang only)" OFF)
+if(POLARIG_FUZZ AND NOT CMAKE_CXX_COMPILER_ID STREQUAL "Clang")
+  message(FATAL_ERROR "POLARIG_FUZZ needs clang (libFuzzer); configure with the \"fuzz\" preset "
+                      "or -DCMAKE_CXX_COMPILER=clang++ (this is ${CMAKE_CXX_COMPILER_ID})")
+endif()
 
 # Strict warnings for our own targets only (not for third-party headers).
 add_library(polarig_warnings INTERFACE)

@@ -10,6 +10,7 @@ PACKAGES=(
   libopencv-dev libopenexr-dev
   libaravis-dev aravis-tools libmodbus-dev libgpiod-dev libusb-1.0-0-dev libv4l-dev
   libgtest-dev libgmock-dev libbenchmark-dev
+  clang libclang-rt-14-dev
   socat python3 python3-pymodbus python3-serial python3-serial-asyncio mbpoll iproute2
 )
 
