@@ -14,6 +14,7 @@
 #include <optional>
 #include <map>
 #include <thread>
+#include <type_traits>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -67,6 +68,27 @@ Result<double> num(const json& j, const char* key, const std::string& where) {
   return j.at(key).get<double>();
 }
 
+// An optional field: absent or null gives `dflt`; any other type than T's is
+// a bad manifest naming the field. (json::value() would throw instead, and
+// nothing above reconstructTake catches: the daemon's worker would die.)
+template <typename T>
+Result<T> optionalField(const json& j, const char* key, T dflt, const std::string& where) {
+  auto it = j.find(key);
+  if (it == j.end() || it->is_null()) return dflt;
+  bool ok = false;
+  if constexpr (std::is_same_v<T, bool>) ok = it->is_boolean();
+  else if constexpr (std::is_same_v<T, std::string>) ok = it->is_string();
+  else ok = it->is_number();
+  if (!ok) return badManifest(where + "." + key + " has the wrong type");
+  return it->get<T>();
+}
+
+// A string field for the record, or "" when absent or not a string.
+std::string textOr(const json& j, const char* key) {
+  auto r = optionalField(j.is_object() ? j : json::object(), key, std::string(), "");
+  return r ? r.value() : std::string();
+}
+
 Result<CameraInfo> parseCamera(const json& c, std::size_t i) {
   const std::string where = "cameras[" + std::to_string(i) + "]";
   CameraInfo cam;
@@ -76,12 +98,18 @@ Result<CameraInfo> parseCamera(const json& c, std::size_t i) {
   auto w = num(c, "width", where), h = num(c, "height", where);
   if (!w) return std::move(w).error();
   if (!h) return std::move(h).error();
+  // Range first: converting an out-of-range double to int is undefined.
+  if (!(w.value() >= 1 && w.value() <= 65536 && h.value() >= 1 && h.value() <= 65536))
+    return badManifest(where + ": width and height must be 1..65536");
   cam.width = static_cast<int>(w.value());
   cam.height = static_cast<int>(h.value());
-  if (cam.width <= 0 || cam.height <= 0) return badManifest(where + ": width and height must be positive");
-  cam.bit_depth = c.value("bit_depth", 16);
-  if (cam.bit_depth < 1 || cam.bit_depth > 16) return badManifest(where + ".bit_depth must be 1..16");
-  cam.black_level = c.value("black_level", 0.0);
+  auto bit_depth = optionalField(c, "bit_depth", 16.0, where);
+  if (!bit_depth) return std::move(bit_depth).error();
+  if (!(bit_depth.value() >= 1 && bit_depth.value() <= 16)) return badManifest(where + ".bit_depth must be 1..16");
+  cam.bit_depth = static_cast<int>(bit_depth.value());
+  auto black_level = optionalField(c, "black_level", 0.0, where);
+  if (!black_level) return std::move(black_level).error();
+  cam.black_level = black_level.value();
   if (!c.contains("intrinsics")) return badManifest(where + ".intrinsics is missing");
   const json& in = c.at("intrinsics");
   const std::string iw = where + ".intrinsics";
@@ -152,11 +180,17 @@ Result<TakeInputs> readTake(const fs::path& dir, const ReconOptions& opt) {
     const json& s = shots[i];
     const std::string where = "take.json shots[" + std::to_string(i) + "]";
     if (!s.is_object()) return paramError("shots", "bad_manifest", where + " is not an object");
-    if (s.value("superseded", false)) continue;
-    const std::string pname = s.value("pattern", std::string());
+    auto superseded = optionalField(s, "superseded", false, where);
+    auto pattern_name = optionalField(s, "pattern", std::string(), where);
+    auto pol_name = optionalField(s, "polarization", std::string(), where);
+    if (!superseded) return paramError("shots", "bad_manifest", superseded.error().message);
+    if (!pattern_name) return paramError("shots", "bad_manifest", pattern_name.error().message);
+    if (!pol_name) return paramError("shots", "bad_manifest", pol_name.error().message);
+    if (superseded.value()) continue;
+    const std::string pname = pattern_name.value();
     auto pat = parsePattern(pname, led_count);
     if (!pat) return paramError("shots", "unknown_pattern", "unknown pattern '" + pname + "' in " + where);
-    const std::string polname = s.value("polarization", std::string());
+    const std::string polname = pol_name.value();
     auto pol = parsePolarization(polname);
     if (!pol) return paramError("shots", "unknown_polarization", "unknown polarization '" + polname + "' in " + where);
     if (!s.contains("index") || !s.at("index").is_number_integer())
@@ -170,8 +204,14 @@ Result<TakeInputs> readTake(const fs::path& dir, const ReconOptions& opt) {
   if (proto.is_object() && proto.contains("shots") && proto.at("shots").is_array()) {
     const json& ps = proto.at("shots");
     for (std::size_t i = 0; i < ps.size(); ++i) {
-      const std::string pname = ps[i].value("pattern", std::string());
-      const std::string polname = ps[i].value("polarization", std::string());
+      const std::string where = "protocol.shots[" + std::to_string(i) + "]";
+      if (!ps[i].is_object()) return badManifest(where + " is not an object");
+      auto pattern_name = optionalField(ps[i], "pattern", std::string(), where);
+      auto pol_name = optionalField(ps[i], "polarization", std::string(), where);
+      if (!pattern_name) return std::move(pattern_name).error();
+      if (!pol_name) return std::move(pol_name).error();
+      const std::string pname = pattern_name.value();
+      const std::string polname = pol_name.value();
       if (!parsePattern(pname, led_count))
         return paramError("protocol", "unknown_pattern",
                           "unknown pattern '" + pname + "' in take.json protocol.shots[" + std::to_string(i) + "]");
@@ -191,8 +231,12 @@ Result<TakeInputs> readTake(const fs::path& dir, const ReconOptions& opt) {
       const std::string label = shotLabel(index, names.first, names.second);
       if (!found) return paramError("shots", "missing_shot", label + " is missing from take.json");
       std::string file;
-      for (const json& f : found->frames)
-        if (f.is_object() && f.value("camera", std::string()) == cam.id) file = f.value("file", std::string());
+      for (const json& f : found->frames) {
+        if (!f.is_object() || f.value("camera", json()) != cam.id) continue;
+        auto name = optionalField(f, "file", std::string(), label + " frame of " + cam.id);
+        if (!name) return paramError("shots", "bad_manifest", name.error().message);
+        file = name.value();
+      }
       if (file.empty()) return paramError("shots", "missing_shot", label + " is missing for camera " + cam.id);
       refs.push_back({index, found->pattern, found->pol, file});
     }
@@ -512,12 +556,12 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
       inputs_json.push_back({{"index", s.index}, {"pattern", s.pattern.name()},
                              {"polarization", toString(s.polarization)}, {"file", s.file}});
     json header = {{"format", "polarig.recon/1"},
-                   {"take_id", in.manifest.value("take_id", "")},
+                   {"take_id", textOr(in.manifest, "take_id")},
                    {"take_dir", take_dir.string()},
                    {"camera", cam.id},
                    {"width", cam.width},
                    {"height", cam.height},
-                   {"protocol", in.manifest.value("protocol", json::object()).value("name", "")},
+                   {"protocol", in.manifest.contains("protocol") ? textOr(in.manifest.at("protocol"), "name") : ""},
                    {"inputs", inputs_json}};
     header.update(info);
     info = std::move(header);
