@@ -1,7 +1,9 @@
 // Fuzz target: the two readers of take.json, on any bytes as take.json.
 // A storage root holds one session (a valid session.json listing the take)
 // and one take directory with 15 small 16-bit frames of one camera, cam0, in
-// the names the 15-shot protocol gives them; the input is its take.json.
+// the names the 15-shot protocol gives them; the input is its take.json. An
+// input with a NUL byte (never in JSON text) is take.json before it and the
+// session's session.json after it, so recovery's reading of both is fuzzed.
 //  1. storage: SessionStore::init() (start-up recovery), then listSessions(),
 //     takePath() and sessionManifest(), as the daemon and capture.wait use them.
 //  2. reconstruction: reconstructTake() on the take directory.
@@ -99,7 +101,7 @@ void writeFile(const fs::path& path, const std::string& bytes) {
 }
 
 // A fresh root: the session, the take's frames and the input as take.json.
-void layOut(Fixture& fx, const std::string& take_json) {
+void layOut(Fixture& fx, const std::string& take_json, const std::string& session_json) {
   std::error_code ec;
   fs::remove_all(fx.root, ec);
   FUZZ_CHECK(!ec);
@@ -107,7 +109,7 @@ void layOut(Fixture& fx, const std::string& take_json) {
   fs::create_directories(frames, ec);
   FUZZ_CHECK(!ec);
   for (std::size_t i = 0; i < kFrames.size(); ++i) writeFile(frames / (kFrames[i] + ".pgm"), fx.frame_bytes[i]);
-  writeFile(fx.root / kSubject / kSession / "session.json", fx.session_json);
+  writeFile(fx.root / kSubject / kSession / "session.json", session_json);
   writeFile(fx.take_dir / "take.json", take_json);
 }
 
@@ -120,7 +122,12 @@ std::string readAll(const fs::path& path) {
 
 extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size) {
   Fixture& fx = fixture();
-  layOut(fx, std::string(reinterpret_cast<const char*>(data), size));
+  const std::string input(reinterpret_cast<const char*>(data), size);
+  const std::size_t nul = input.find('\0');
+  if (nul == std::string::npos)
+    layOut(fx, input, fx.session_json);
+  else
+    layOut(fx, input.substr(0, nul), input.substr(nul + 1));
 
   {
     polarig::storage::SessionStore store(fx.root, *fx.writer);
