@@ -81,6 +81,13 @@ std::string str(const json& j, const char* key) {
   return it != j.end() && it->is_string() ? it->get<std::string>() : std::string();
 }
 
+// True only for a boolean true: a hand-edited manifest ("closed": "yes") must
+// not make json::value() throw, least of all in start-up recovery.
+bool flag(const json& j, const char* key) {
+  auto it = j.find(key);
+  return it != j.end() && it->is_boolean() && it->get<bool>();
+}
+
 Error storageContext(Error e, const std::string& what) {
   // Keep the reason (disk_full vs io_error) and the path the inner error names.
   e.message = what + ": " + e.message;
@@ -133,7 +140,7 @@ SessionInfo infoFrom(const json& manifest, const fs::path& dir) {
   info.path = dir;
   auto takes = manifest.find("takes");
   info.takes = takes != manifest.end() && takes->is_array() ? static_cast<int>(takes->size()) : 0;
-  info.closed = manifest.value("closed", false);
+  info.closed = flag(manifest, "closed");
   return info;
 }
 
@@ -320,7 +327,7 @@ struct SessionStore::Impl {
         changed = true;
       }
     }
-    if (!session.value("closed", false)) {
+    if (!flag(session, "closed")) {
       // No session is open after a restart; say so rather than list it as open.
       session["closed"] = true;
       session["closed_at"] = utcNow();
