@@ -277,11 +277,13 @@ struct SessionStore::Impl {
   void recoverSession(const fs::path& dir, int& takes_recovered) {
     const fs::path file = dir / kSessionFile;
     auto m = readJson(file);
-    if (!m) {
-      spdlog::warn("storage: cannot recover session {}: {}", dir.string(), m.error().message);
-      return;
-    }
-    json& session = *m;
+    // An unreadable session.json is left as it is, but its takes are still
+    // recovered: none may stay "capturing" because of it.
+    const bool session_readable = m.ok();
+    if (!session_readable)
+      spdlog::warn("storage: cannot recover session {} (its takes are recovered, session.json is left "
+                   "as it is): {}", dir.string(), m.error().message);
+    json session = session_readable ? std::move(m).value() : json::object();
     bool changed = false;
     if (!session["takes"].is_array()) session["takes"] = json::array();
     for (const auto& take_dir : subdirs(dir / "takes")) {
@@ -334,7 +336,7 @@ struct SessionStore::Impl {
       session["closed_by"] = "recovery";
       changed = true;
     }
-    if (changed) {
+    if (changed && session_readable) {
       std::sort(session["takes"].begin(), session["takes"].end(),
                 [](const json& a, const json& b) { return str(a, "take_id") < str(b, "take_id"); });
       if (Status st = writeJson(file, session); !st) {
