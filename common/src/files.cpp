@@ -1,6 +1,7 @@
 #include "polarig/common/files.h"
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -44,7 +45,28 @@ fs::path tempPathFor(const fs::path& path) {
           std::to_string(counter.fetch_add(1)));
 }
 
+std::atomic<mode_t> g_file_mode{0640};
+std::atomic<mode_t> g_dir_mode{0750};
+std::atomic<gid_t> g_group{static_cast<gid_t>(-1)};
+
 }  // namespace
+
+void setFileModes(const FileModes& modes) {
+  g_file_mode = modes.file & 07777;
+  g_dir_mode = modes.dir & 07777;
+  g_group = modes.group;
+}
+
+FileModes fileModes() { return {g_file_mode.load(), g_dir_mode.load(), g_group.load()}; }
+
+Status applyFileModes(const fs::path& path, bool is_dir) {
+  const FileModes m = fileModes();
+  if (m.group != static_cast<gid_t>(-1) && ::chown(path.c_str(), static_cast<uid_t>(-1), m.group) != 0)
+    return storageError(path, "set the group of", errno);
+  // After chown, which clears set-id bits.
+  if (::chmod(path.c_str(), is_dir ? m.dir : m.file) != 0) return storageError(path, "set the mode of", errno);
+  return {};
+}
 
 Status writeFileAtomic(const fs::path& path, std::string_view bytes, bool sync) {
   return writeFileAtomic2(path, bytes, {}, sync);
@@ -53,9 +75,15 @@ Status writeFileAtomic(const fs::path& path, std::string_view bytes, bool sync) 
 Status writeFileAtomic2(const fs::path& path, std::string_view header, std::string_view body,
                         bool sync) {
   const fs::path tmp = tempPathFor(path);
-  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, 0644);
+  const FileModes modes = fileModes();
+  const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_CLOEXEC, modes.file);
   if (fd < 0) return storageError(tmp, "create", errno);
-  Status st = writeAll(fd, header, tmp);
+  Status st;
+  // The umask may have narrowed the mode; the policy is exact.
+  if (modes.group != static_cast<gid_t>(-1) && ::fchown(fd, static_cast<uid_t>(-1), modes.group) != 0)
+    st = storageError(tmp, "set the group of", errno);
+  if (st && ::fchmod(fd, modes.file) != 0) st = storageError(tmp, "set the mode of", errno);
+  if (st) st = writeAll(fd, header, tmp);
   if (st) st = writeAll(fd, body, tmp);
   if (st && sync && ::fdatasync(fd) != 0) st = storageError(tmp, "flush", errno);
   if (::close(fd) != 0 && st) st = storageError(tmp, "close", errno);
@@ -80,9 +108,16 @@ Status syncDirectory(const fs::path& dir) {
 
 Status makeDirectories(const fs::path& dir) {
   std::error_code ec;
-  fs::create_directories(dir, ec);
-  if (ec) return storageError(dir, "create directory", ec.value());
-  return {};
+  if (fs::is_directory(dir, ec)) return {};
+  // Parents first, then this one, each made with the policy's mode.
+  const fs::path parent = dir.parent_path();
+  if (!parent.empty() && parent != dir)
+    if (Status st = makeDirectories(parent); !st) return st;
+  if (::mkdir(dir.c_str(), fileModes().dir) != 0) {
+    if (errno == EEXIST && fs::is_directory(dir, ec)) return {};  // made meanwhile
+    return storageError(dir, "create directory", errno);
+  }
+  return applyFileModes(dir, true);
 }
 
 Result<std::string> readFile(const fs::path& path) {

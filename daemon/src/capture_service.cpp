@@ -613,7 +613,7 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
       error = run->storage_error;
     }
   }
-  const std::string status = statusName(st);
+  std::string status = statusName(st);
   if (st == sequencer::TakeStatus::Interrupted || st == sequencer::TakeStatus::Aborted) {
     // The safe state (PROTOCOL.md): lights dark (done by the sequencer),
     // polarizer crossed.
@@ -643,8 +643,17 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
     fields["error"] = {{"reason", error->reason}, {"message", error->message}, {"device", error->device}};
   Status fin = run->recorder->finish(status, fields);
   if (!fin) spdlog::error("[{}] final manifest not written: {}", run->take_id, fin.error().message);
-  (void)store_.takeEnded(run->take_id, status);
   const json manifest = run->recorder->manifest();
+  if (manifest.value("status", status) != status) {
+    // Storage failed the take (its final manifest could not be written as
+    // it was): report what take.json and session.json say.
+    status = manifest.value("status", status);
+    st = sequencer::TakeStatus::Failed;
+    fields["error"] = manifest.value("error", json::object());
+    error = makeError(ErrorCode::Storage, fields["error"].value("reason", "io_error"),
+                      fields["error"].value("message", ""));
+  }
+  (void)store_.takeEnded(run->take_id, status);
 
   json result = {{"take_id", run->take_id}, {"status", status}, {"path", run->path.string()},
                  {"shots", manifest.value("shots", json::array()).size()},

@@ -303,10 +303,9 @@ Result<fs::path> makeTempDir(const fs::path& recon, const std::string& camera) {
   std::string tmpl = (recon / ("." + camera + ".tmp-XXXXXX")).string();
   if (!::mkdtemp(tmpl.data()))
     return makeError(ErrorCode::Storage, "io_error", "cannot create " + tmpl + ": " + std::strerror(errno));
-  // mkdtemp makes it 0700; the outputs are as readable as the take.
-  std::error_code ec;
-  fs::permissions(tmpl, fs::perms::owner_all | fs::perms::group_read | fs::perms::group_exec |
-                            fs::perms::others_read | fs::perms::others_exec, ec);
+  // mkdtemp makes it 0700; the outputs are as readable as the take (the
+  // process's storage policy, common/files.h).
+  (void)applyFileModes(tmpl, true);
   return fs::path(tmpl);
 }
 

@@ -1,10 +1,14 @@
 #include "polarig/storage/session_store.h"
 
+#include <fcntl.h>
 #include <signal.h>
+#include <sys/statvfs.h>
 #include <sys/types.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <cerrno>
+#include <cstring>
 #include <chrono>
 #include <cstdio>
 #include <ctime>
@@ -28,6 +32,10 @@ constexpr const char* kSessionFormat = "polarig.session/1";
 constexpr const char* kTakeFormat = "polarig.take/1";
 constexpr const char* kSessionFile = "session.json";
 constexpr const char* kTakeFile = "take.json";
+// Space set aside at take start for the final take.json and session.json, so
+// a take that fills the disk still ends in the state capture.wait reports.
+constexpr const char* kReserveFile = ".manifest-reserve";
+constexpr const char* kLockFile = "polarigd.lock";
 
 // Fields of take.json that annotate()/finish()/TakeHeader::extra may not
 // replace: they are what readers rely on and what this module keeps true.
@@ -125,6 +133,97 @@ void removeDeadTemporaries(const fs::path& dir) {
   }
 }
 
+// What the final rewrite of take.json and session.json may need: a generous
+// bound on a manifest entry per shot and camera (frames, timing, frame_times),
+// the take's fixed part and the session manifest as it is now.
+std::uint64_t manifestReserveBytes(std::size_t shots, std::size_t cameras, std::size_t fixed_bytes) {
+  return (64u << 10) + 2 * fixed_bytes + 4096u * (shots + 4) * std::max<std::size_t>(1, cameras);
+}
+
+// Sets `bytes` aside in `file` (posix_fallocate: real blocks, not a sparse
+// hole). Best effort: a take whose reserve failed still runs; its final
+// rewrite just has no room held for it.
+void makeReserve(const fs::path& file, std::uint64_t bytes) {
+  const FileModes modes = fileModes();
+  const int fd = ::open(file.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, modes.file);
+  if (fd < 0) {
+    spdlog::warn("storage: no manifest reserve at {}: {}", file.string(), std::strerror(errno));
+    return;
+  }
+  const int rc = ::posix_fallocate(fd, 0, static_cast<off_t>(bytes));
+  ::close(fd);
+  if (rc != 0) {
+    spdlog::warn("storage: no manifest reserve at {}: {}", file.string(), std::strerror(rc));
+    std::error_code ec;
+    fs::remove(file, ec);
+  }
+}
+
+void releaseReserve(const fs::path& take_dir) {
+  std::error_code ec;
+  fs::remove(take_dir / kReserveFile, ec);
+}
+
+// Reconstruction's staging directories (recon/.<camera>.tmp-XXXXXX, and
+// ".old" beside them while outputs are swapped): a daemon killed while
+// reconstructing leaves them; they are never renamed into place.
+void removeReconTemporaries(const fs::path& take_dir) {
+  std::error_code ec;
+  const fs::path recon = take_dir / "recon";
+  if (!fs::is_directory(recon, ec)) return;
+  std::vector<fs::path> stale;
+  for (fs::directory_iterator it(recon, ec), end; !ec && it != end; it.increment(ec)) {
+    const std::string name = it->path().filename().string();
+    if (name.size() > 1 && name[0] == '.' && name.find(".tmp-") != std::string::npos) stale.push_back(it->path());
+  }
+  for (const auto& p : stale) {
+    std::error_code ec2;
+    if (fs::remove_all(p, ec2) != static_cast<std::uintmax_t>(-1) && !ec2)
+      spdlog::info("storage: removed stale reconstruction temporary {}", p.string());
+  }
+}
+
+// Frame files under frames/ that `take` does not name anywhere (shots,
+// failed_shots, unlisted_frames): renamed into place by a writer thread of a
+// daemon killed before the manifest naming them was rewritten. Complete
+// (renamed only after the write, and synced first when storage.sync), but no
+// shot.completed ever acknowledged them.
+json unlistedFrames(const fs::path& take_dir, const json& take) {
+  std::set<std::string> named;
+  for (const char* list : {"shots", "failed_shots", "unlisted_frames"}) {
+    auto it = take.find(list);
+    if (it == take.end() || !it->is_array()) continue;
+    for (const auto& e : *it) {
+      if (!e.is_object()) continue;
+      if (e.contains("file") && e["file"].is_string()) named.insert(e["file"].get<std::string>());
+      auto fr = e.find("frames");
+      if (fr == e.end() || !fr->is_array()) continue;
+      for (const auto& f : *fr)
+        if (f.is_object() && f.contains("file") && f["file"].is_string()) named.insert(f["file"].get<std::string>());
+    }
+  }
+  json out = json::array();
+  std::error_code ec;
+  for (const auto& cam : subdirs(take_dir / "frames")) {
+    std::vector<fs::path> files;
+    for (fs::directory_iterator it(cam, ec), end; !ec && it != end; it.increment(ec)) {
+      const std::string name = it->path().filename().string();
+      std::error_code ec2;
+      if (name.empty() || name[0] == '.' || !it->is_regular_file(ec2)) continue;
+      files.push_back(it->path());
+    }
+    std::sort(files.begin(), files.end());
+    for (const auto& f : files) {
+      const std::string rel = f.lexically_relative(take_dir).generic_string();
+      if (named.count(rel)) continue;
+      std::error_code ec2;
+      const auto bytes = fs::file_size(f, ec2);
+      out.push_back({{"camera", cam.filename().string()}, {"file", rel}, {"bytes", ec2 ? 0 : bytes}});
+    }
+  }
+  return out;
+}
+
 SessionInfo infoFrom(const json& manifest, const fs::path& dir) {
   SessionInfo info;
   info.session_id = str(manifest, "session_id");
@@ -188,14 +287,26 @@ struct SessionStore::Impl {
   // Sets a take's status in its session's manifest: in memory if the session
   // is open, else on disk (a take may end after its session was closed by a
   // recovery, or in a test).
+  // `error` ({reason, message, device}, or null; nullopt: left as it is) is
+  // kept with the status, so that recovery can finish a take.json whose
+  // final rewrite failed.
   Status setTakeStatus(const std::string& session_id, const fs::path& session_dir,
-                       const std::string& take_id, const std::string& status, bool release) {
+                       const std::string& take_id, const std::string& status, bool release,
+                       const std::optional<json>& error = std::nullopt) {
     std::lock_guard<std::mutex> g(mutex);
+    const auto update = [&](json& t) {
+      t["status"] = status;
+      if (!error) return;
+      if (error->is_object())
+        t["error"] = *error;
+      else
+        t.erase("error");
+    };
     if (open && open->info.session_id == session_id) {
       if (release && open->recording > 0) --open->recording;
       for (auto& t : open->manifest["takes"]) {
         if (str(t, "take_id") == take_id) {
-          t["status"] = status;
+          update(t);
           return writeOpenLocked();
         }
       }
@@ -206,7 +317,7 @@ struct SessionStore::Impl {
     if (!m) return std::move(m).error();
     for (auto& t : (*m)["takes"]) {
       if (str(t, "take_id") == take_id) {
-        t["status"] = status;
+        update(t);
         return writeJson(session_dir / kSessionFile, *m);
       }
     }
@@ -267,7 +378,7 @@ struct SessionStore::Impl {
     }
   }
 
-  void recoverSession(const fs::path& dir, int& takes_recovered) {
+  void recoverSession(const fs::path& dir, int& takes_recovered, std::vector<SessionStore::TakeRef>& awaiting_qc) {
     const fs::path file = dir / kSessionFile;
     auto m = readJson(file);
     if (!m) {
@@ -278,6 +389,10 @@ struct SessionStore::Impl {
     bool changed = false;
     if (!session["takes"].is_array()) session["takes"] = json::array();
     for (const auto& take_dir : subdirs(dir / "takes")) {
+      // Room held for a final rewrite that never came: freed first, so the
+      // rewrite below has it.
+      releaseReserve(take_dir);
+      removeReconTemporaries(take_dir);
       const fs::path take_file = take_dir / kTakeFile;
       std::error_code ec;
       if (!fs::exists(take_file, ec)) continue;
@@ -287,20 +402,43 @@ struct SessionStore::Impl {
         continue;
       }
       json& take = *t;
+      const std::string take_id = take_dir.filename().string();
       if (str(take, "status") == "capturing") {
-        // Killed mid-take: the frames it names are complete (a manifest never
-        // names anything else), so the take stays readable as interrupted.
-        take["status"] = "interrupted";
+        // The frames it names are complete (a manifest never names anything
+        // else), so the take stays readable. If the take ended but its final
+        // take.json could not be written (disk full), session.json has the
+        // status and error it ended with; otherwise it was killed mid-take.
+        std::string final_status = "interrupted";
+        json final_error = nullptr;
+        for (const auto& e : session["takes"]) {
+          if (str(e, "take_id") != take_id) continue;
+          if (validStatus(str(e, "status"))) final_status = str(e, "status");
+          if (e.contains("error") && e["error"].is_object()) final_error = e["error"];
+        }
+        take["status"] = final_status;
+        if (final_error.is_object()) take["error"] = final_error;
+        if (take.value("ended_at", json()).is_null()) take["ended_at"] = utcNow();
         take["recovered_at"] = utcNow();
+        json unlisted = unlistedFrames(take_dir, take);
+        if (!unlisted.empty()) {
+          json& list = take["unlisted_frames"];
+          if (!list.is_array()) list = json::array();
+          for (auto& f : unlisted) list.push_back(std::move(f));
+          spdlog::warn("storage: take {}: {} frame file(s) on disk that no stored shot names; listed in "
+                       "unlisted_frames",
+                       take_dir.string(), unlisted.size());
+        }
         if (Status st = writeJson(take_file, take); !st) {
-          spdlog::error("storage: cannot mark {} interrupted: {}", take_dir.string(),
-                        st.error().message);
+          spdlog::error("storage: cannot mark {} {}: {}", take_dir.string(), final_status, st.error().message);
           continue;
         }
         ++takes_recovered;
-        spdlog::warn("storage: take {} was left capturing; marked interrupted", take_dir.string());
+        spdlog::warn("storage: take {} was left capturing; marked {}{}", take_dir.string(), final_status,
+                     final_error.is_object() ? " (" + str(final_error, "reason") + ")" : std::string());
       }
-      const std::string take_id = take_dir.filename().string();
+      if (str(take, "status") == "complete" && take.contains("qc") && take["qc"].is_object() &&
+          str(take["qc"], "state") == "pending")
+        awaiting_qc.push_back({take_id, take_dir});
       const std::string status = str(take, "status");
       bool found = false;
       for (auto& e : session["takes"]) {
@@ -674,16 +812,42 @@ Status RecorderState::finish(const std::string& status, const json& fields) {
   manifest_["status"] = status;
   manifest_["ended_at"] = utcNow();
   if (first_error_) manifest_["storage_error"] = errorJson(*first_error_);
-  const std::string text = manifest_.dump(2) + "\n";
+  std::string text = manifest_.dump(2) + "\n";
   finished_ = true;
   const std::optional<Error> earlier = first_error_;
   lk.unlock();
 
+  // The room held since beginTake is for exactly these two rewrites.
+  releaseReserve(dir_);
   Status written = writeFileAtomic(dir_ / kTakeFile, text, true);
-  Status recorded = store_->setTakeStatus(session_id_, session_dir_, take_id_, status, true);
+  if (!written) {
+    // Whatever the take achieved, a take whose manifest cannot say so did
+    // not complete: try once more, smaller if need be, as failed with the
+    // write error, so take.json, session.json and capture.wait agree.
+    spdlog::error("storage: take {}: final manifest not written: {}", take_id_, written.error().message);
+    lk.lock();
+    if (manifest_["status"] == "complete") manifest_["status"] = "failed";
+    if (!manifest_.contains("error") || !manifest_["error"].is_object())
+      manifest_["error"] = {{"reason", written.error().reason},
+                            {"message", "final take.json not written: " + written.error().message},
+                            {"device", ""}};
+    manifest_["storage_error"] = errorJson(written.error());
+    text = manifest_.dump() + "\n";
+    lk.unlock();
+    if (Status again = writeFileAtomic(dir_ / kTakeFile, text, true); !again)
+      spdlog::error("storage: take {}: failed manifest not written either: {}", take_id_, again.error().message);
+  }
+  json final_error;
+  std::string final_status;
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    final_status = str(manifest_, "status");
+    final_error = manifest_.contains("error") && manifest_["error"].is_object() ? manifest_["error"] : json();
+  }
+  Status recorded = store_->setTakeStatus(session_id_, session_dir_, take_id_, final_status, true, final_error);
+  if (earlier) return *earlier;
   if (!written) return written;
   if (!recorded) return recorded;
-  if (earlier) return *earlier;
   return {};
 }
 
@@ -732,11 +896,81 @@ SessionStore::SessionStore(fs::path root, FrameWriter& writer)
       writer_(writer),
       impl_(std::make_shared<Impl>(root_)) {}
 
+SessionStore::~SessionStore() {
+  if (lock_fd_ >= 0) ::close(lock_fd_);  // releases the lock
+}
+
+namespace {
+
+// A POSIX record lock (fcntl F_SETLK) on <root>/polarigd.lock: held by the
+// process, released by the kernel when it dies (kill -9 included), so a
+// lock file left behind never blocks the next daemon. The file keeps the
+// holder's pid for the message a second daemon prints.
+Result<int> lockRoot(const fs::path& root) {
+  const fs::path file = root / kLockFile;
+  const int fd = ::open(file.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, fileModes().file);
+  if (fd < 0)
+    return makeError(ErrorCode::Storage, errno == ENOSPC ? "disk_full" : "io_error",
+                     "cannot open the storage lock " + file.string() + ": " + std::strerror(errno));
+  struct flock fl {};
+  fl.l_type = F_WRLCK;
+  fl.l_whence = SEEK_SET;
+  if (::fcntl(fd, F_SETLK, &fl) != 0) {
+    const int err = errno;
+    struct flock who {};
+    who.l_type = F_WRLCK;
+    who.l_whence = SEEK_SET;
+    std::string holder = "another process";
+    if (::fcntl(fd, F_GETLK, &who) == 0 && who.l_type != F_UNLCK) holder = "process " + std::to_string(who.l_pid);
+    ::close(fd);
+    if (err == EACCES || err == EAGAIN)
+      return makeError(ErrorCode::NotAllowed, "storage_locked",
+                       "storage root " + root.string() + " is in use by " + holder + " (lock " + file.string() +
+                           "); one polarigd per storage root");
+    return makeError(ErrorCode::Storage, "io_error", "cannot lock " + file.string() + ": " + std::strerror(err));
+  }
+  const std::string pid = std::to_string(::getpid()) + "\n";
+  if (::ftruncate(fd, 0) != 0 || ::pwrite(fd, pid.data(), pid.size(), 0) < 0)
+    spdlog::warn("storage: cannot write the pid into {}: {}", file.string(), std::strerror(errno));
+  return fd;
+}
+
+std::size_t protocolShots(const TakeHeader& header) {
+  if (!header.protocol.is_object()) return 0;
+  auto it = header.protocol.find("shots");
+  return it != header.protocol.end() && it->is_array() ? it->size() : 0;
+}
+
+std::uint64_t frameBytes(const json& camera, FrameFormat format) {
+  const auto num = [&](const char* key, std::uint64_t dflt) -> std::uint64_t {
+    auto it = camera.find(key);
+    return it != camera.end() && it->is_number() && it->get<double>() > 0 ? it->get<std::uint64_t>() : dflt;
+  };
+  const std::uint64_t pixels = num("width", 0) * num("height", 0);
+  const bool wide = num("bit_depth", 16) > 8;
+  switch (format) {
+    case FrameFormat::Pgm: return 32 + pixels * (wide ? 2 : 1);
+    // Stored 16-bit; zlib's worst case adds under 0.1 % to raw data.
+    case FrameFormat::Png: return 4096 + pixels * 2 + pixels * 2 / 500;
+    case FrameFormat::Tiff: return 4096 + pixels * 2;
+  }
+  return pixels * 2;
+}
+
+}  // namespace
+
 Status SessionStore::init() {
   const std::string what = "storage root " + root_.string() + " is not writable";
   if (Status st = makeDirectories(root_); !st) return storageContext(std::move(st).error(), what);
   if (!isDir(root_)) {
     return makeError(ErrorCode::Storage, "io_error", what + ": not a directory");
+  }
+  // Before anything under the root is changed: recovery must never rewrite
+  // the takes of a daemon that is still running.
+  if (lock_fd_ < 0) {
+    auto fd = lockRoot(root_);
+    if (!fd) return std::move(fd).error();
+    lock_fd_ = fd.value();
   }
   // Proves we can create, write and rename here (root ignores permissions,
   // but not a read-only mount or a full disk).
@@ -749,17 +983,33 @@ Status SessionStore::init() {
 
   std::lock_guard<std::mutex> g(impl_->mutex);
   int recovered = 0;
+  awaiting_qc_.clear();
   for (const auto& subject : subdirs(root_)) {
     for (const auto& session : subdirs(subject)) {
       if (impl_->open && impl_->open->info.path == session) continue;
       std::error_code ec2;
       if (!fs::exists(session / kSessionFile, ec2)) continue;
       removeDeadTemporaries(session);
-      impl_->recoverSession(session, recovered);
+      impl_->recoverSession(session, recovered, awaiting_qc_);
     }
   }
   if (recovered > 0) spdlog::warn("storage: {} interrupted take(s) recovered", recovered);
+  if (!awaiting_qc_.empty())
+    spdlog::warn("storage: {} complete take(s) whose reconstruction never ended", awaiting_qc_.size());
   return {};
+}
+
+std::uint64_t SessionStore::takeBytesNeeded(const TakeHeader& header) const {
+  const std::size_t shots = protocolShots(header);
+  const std::size_t cameras = header.cameras.is_array() ? header.cameras.size() : 0;
+  std::uint64_t per_shot = 0;
+  if (header.cameras.is_array())
+    for (const auto& c : header.cameras)
+      if (c.is_object()) per_shot += frameBytes(c, writer_.options().format);
+  const std::uint64_t frames = per_shot * shots;
+  const std::size_t fixed = header.protocol.dump().size() + header.leds.dump().size() +
+                            header.cameras.dump().size() + header.plan.dump().size() + header.extra.dump().size();
+  return frames + frames / 4 + manifestReserveBytes(shots, cameras, fixed) + kTakeSlackBytes;
 }
 
 Result<SessionInfo> SessionStore::openSession(const std::string& subject, const json& meta) {
@@ -917,6 +1167,23 @@ Result<std::unique_ptr<TakeRecorder>> SessionStore::beginTake(const TakeHeader& 
     if (!fs::exists(dir, ec)) break;
   }
 
+  // Room for the whole take before anything is made, so a take never fires
+  // shots that cannot be stored.
+  const std::uint64_t needed = takeBytesNeeded(header);
+  struct statvfs vfs {};
+  if (::statvfs(session_dir.c_str(), &vfs) == 0) {
+    const std::uint64_t free_bytes = static_cast<std::uint64_t>(vfs.f_bavail) * vfs.f_frsize;
+    if (free_bytes < needed) {
+      Error e = makeError(ErrorCode::Storage, "disk_full",
+                          "take needs " + std::to_string(needed) + " bytes on " + session_dir.string() + ", " +
+                              std::to_string(free_bytes) + " free; free space or use another storage root");
+      spdlog::error("storage: take refused: {}", e.message);
+      return e;
+    }
+  } else {
+    spdlog::warn("storage: cannot read free space of {}: {}", session_dir.string(), std::strerror(errno));
+  }
+
   for (const auto& cam : cameras) {
     if (Status st = makeDirectories(dir / "frames" / cam); !st) return std::move(st).error();
   }
@@ -944,6 +1211,9 @@ Result<std::unique_ptr<TakeRecorder>> SessionStore::beginTake(const TakeHeader& 
   m["ended_at"] = nullptr;
   m["shots"] = json::array();
   if (Status st = writeJson(dir / kTakeFile, m); !st) return std::move(st).error();
+  makeReserve(dir / kReserveFile,
+              manifestReserveBytes(protocolShots(header), cameras.size(),
+                                   m.dump().size() + open.manifest.dump().size()));
 
   takes.push_back({{"take_id", take_id},
                    {"expression", header.expression},
@@ -951,6 +1221,7 @@ Result<std::unique_ptr<TakeRecorder>> SessionStore::beginTake(const TakeHeader& 
                    {"path", "takes/" + take_id}});
   if (Status st = impl_->writeOpenLocked(); !st) {
     takes.erase(takes.size() - 1);
+    releaseReserve(dir);
     return std::move(st).error();
   }
   open.info.takes = static_cast<int>(takes.size());

@@ -1,5 +1,7 @@
 #include "polarig/storage/session_store.h"
 
+#include <sys/stat.h>
+
 #include <chrono>
 #include <condition_variable>
 #include <fstream>
@@ -131,7 +133,9 @@ TEST_F(StoreTest, InitCreatesRootAndListsNothing) {
   ASSERT_TRUE(store_.init());
   EXPECT_TRUE(fs::is_directory(root()));
   EXPECT_TRUE(store_.listSessions(std::nullopt).empty());
-  EXPECT_EQ(test::entriesUnder(root()), 0u);  // the write probe is gone
+  // The write probe is gone; the lock that makes the root this store's stays.
+  EXPECT_EQ(test::filesUnder(root()), std::set<std::string>{"polarigd.lock"});
+  EXPECT_EQ(test::entriesUnder(root()), 1u);
 }
 
 TEST_F(StoreTest, UnwritableRootIsAStorageErrorNamingThePath) {
@@ -234,8 +238,8 @@ TEST_F(StoreTest, InvalidNamesNeverCreateAnything) {
     EXPECT_EQ(r.error().reason, "invalid_name") << bad;
     EXPECT_EQ(r.error().field, "subject");
   }
-  EXPECT_EQ(test::entriesUnder(root()), 0u);
-  EXPECT_EQ(test::entriesUnder(dir_.path()), 1u);  // only root itself
+  EXPECT_EQ(test::filesUnder(root()), std::set<std::string>{"polarigd.lock"});
+  EXPECT_EQ(test::entriesUnder(dir_.path()), 2u);  // only root itself and its lock
 
   auto info = store_.openSession("emily", json::object());
   ASSERT_TRUE(info);
@@ -252,7 +256,8 @@ TEST_F(StoreTest, InvalidNamesNeverCreateAnything) {
   ASSERT_FALSE(r);
   EXPECT_EQ(r.error().reason, "invalid_name");
   EXPECT_FALSE(fs::exists(info->path / "takes"));
-  EXPECT_EQ(test::filesUnder(dir_.path()), std::set<std::string>{"root/emily/" + info->session_id + "/session.json"});
+  EXPECT_EQ(test::filesUnder(dir_.path()),
+            (std::set<std::string>{"root/polarigd.lock", "root/emily/" + info->session_id + "/session.json"}));
 }
 
 TEST_F(StoreTest, BeginTakeNeedsASession) {
@@ -584,6 +589,172 @@ TEST_F(StoreTest, FinishRejectsUnknownStatusAndSecondCall) {
   EXPECT_EQ(late->reason, "take_finished");
   EXPECT_EQ(pool_->inUse(), 0u);
   EXPECT_EQ(readJsonFile(rec->path() / "take.json")["status"], "failed");
+}
+
+TEST_F(StoreTest, RecoveryLeavesNoTemporaryNoPendingQcAndNoUnnamedFrame) {
+  ASSERT_TRUE(store_.init());
+  auto info = store_.openSession("emily", json::object());
+  ASSERT_TRUE(info);
+  fs::path done, killed;
+  {
+    auto rec = begin("smile");
+    ASSERT_TRUE(rec);
+    done = rec->path();
+    rec->addShot(shot(0, "dark", "cross"), nullptr);
+    ASSERT_TRUE(rec->finish("complete", {{"qc", {{"state", "pending"}}}}));
+  }
+  {
+    auto rec = begin("frown");
+    ASSERT_TRUE(rec);
+    killed = rec->path();
+    rec->addShot(shot(0, "dark", "cross"), nullptr);
+    ASSERT_TRUE(rec->finish("complete", json::object()));
+  }
+  // A daemon killed while reconstructing "smile" and while storing shot 1 of
+  // "frown": a staging directory with a partial EXR, "frown" still
+  // capturing with its space reserve, and shot 1's cam0 frame renamed into
+  // place before the manifest named it.
+  fs::create_directories(done / "recon/.cam0.tmp-Ab12Cd");
+  std::ofstream(done / "recon/.cam0.tmp-Ab12Cd/normal.exr") << "partial";
+  fs::create_directories(done / "recon/.cam1.tmp-Zz99Yy.old");
+  json t = readJsonFile(killed / "take.json");
+  t["status"] = "capturing";
+  t["ended_at"] = nullptr;
+  ASSERT_TRUE(writeFileAtomic(killed / "take.json", t.dump(), false));
+  std::ofstream(killed / ".manifest-reserve") << std::string(4096, '\0');
+  std::ofstream(killed / "frames/cam0/01_full_cross.pgm") << "P5\n16 12\n4095\n";
+  json s = readJsonFile(info->path / "session.json");
+  s["takes"][1]["status"] = "capturing";
+  s["closed"] = false;
+  ASSERT_TRUE(writeFileAtomic(info->path / "session.json", s.dump(), false));
+  FrameWriter w({});
+  SessionStore restarted(root(), w);  // the lock is the process's: a restart in-process may take it
+  ASSERT_TRUE(restarted.init());
+  EXPECT_FALSE(test::anyTempFile(root()));
+  EXPECT_FALSE(fs::exists(done / "recon/.cam0.tmp-Ab12Cd"));
+  // The complete take whose reconstruction never ended is handed back.
+  ASSERT_EQ(restarted.takesAwaitingQc().size(), 1u);
+  EXPECT_EQ(restarted.takesAwaitingQc()[0].take_id, done.filename().string());
+  EXPECT_EQ(restarted.takesAwaitingQc()[0].dir, done);
+  ASSERT_TRUE(restarted.setTakeQc(done, {{"state", "skipped"}, {"reason", "reconstruction_off"}}));
+  const json k = readJsonFile(killed / "take.json");
+  EXPECT_EQ(k["status"], "interrupted");
+  EXPECT_EQ(k["shots"], t["shots"]);
+  ASSERT_EQ(k["unlisted_frames"].size(), 1u);
+  EXPECT_EQ(k["unlisted_frames"][0]["file"], "frames/cam0/01_full_cross.pgm");
+  EXPECT_EQ(k["unlisted_frames"][0]["camera"], "cam0");
+  EXPECT_EQ(k["unlisted_frames"][0]["bytes"], 14);
+  // A second start finds nothing more to do.
+  SessionStore again(root(), w);
+  ASSERT_TRUE(again.init());
+  EXPECT_TRUE(again.takesAwaitingQc().empty());
+  EXPECT_EQ(readJsonFile(killed / "take.json")["unlisted_frames"].size(), 1u);
+}
+
+TEST_F(StoreTest, ATakeLeftCapturingEndsAsSessionJsonRecordedIt) {
+  // The final take.json could not be written (disk full) but session.json
+  // was: the restart gives the take the status and error it ended with.
+  ASSERT_TRUE(store_.init());
+  auto info = store_.openSession("emily", json::object());
+  ASSERT_TRUE(info);
+  fs::path take;
+  {
+    auto rec = begin("smile");
+    ASSERT_TRUE(rec);
+    take = rec->path();
+    const json error = {{"reason", "disk_full"}, {"message", "cannot write ...: No space left on device"}, {"device", ""}};
+    ASSERT_TRUE(rec->finish("failed", {{"error", error}}));
+  }
+  const json s = readJsonFile(info->path / "session.json");
+  EXPECT_EQ(s["takes"][0]["status"], "failed");
+  EXPECT_EQ(s["takes"][0]["error"]["reason"], "disk_full");
+  json t = readJsonFile(take / "take.json");
+  t["status"] = "capturing";
+  t.erase("error");
+  ASSERT_TRUE(writeFileAtomic(take / "take.json", t.dump(), false));
+  ASSERT_TRUE(store_.closeSession());
+  FrameWriter w({});
+  SessionStore restarted(root(), w);
+  ASSERT_TRUE(restarted.init());
+  const json r = readJsonFile(take / "take.json");
+  EXPECT_EQ(r["status"], "failed");
+  EXPECT_EQ(r["error"]["reason"], "disk_full");
+  EXPECT_TRUE(r.contains("recovered_at"));
+}
+
+TEST_F(StoreTest, ATakeWithoutRoomIsRefusedWithNothingCreated) {
+  ASSERT_TRUE(store_.init());
+  auto info = store_.openSession("emily", json::object());
+  ASSERT_TRUE(info);
+  // 64 cameras of 65536 x 65536 16-bit pixels: 8 GiB a frame, 1 TiB for the
+  // two shots, 1.25 TiB with the re-shoot quarter. More than a test
+  // machine has free is likely, not certain: compare with statvfs.
+  auto h = header("huge");
+  const json cam = h.cameras[0];
+  h.cameras = json::array();
+  for (int i = 0; i < 64; ++i) {
+    json c = cam;
+    c["id"] = "cam" + std::to_string(i);
+    c["width"] = 65536;
+    c["height"] = 65536;
+    h.cameras.push_back(c);
+  }
+  const std::uint64_t per_frame = 32 + 65536ull * 65536ull * 2;
+  const std::uint64_t needed = store_.takeBytesNeeded(h);
+  EXPECT_GE(needed, 64 * 2 * per_frame * 5 / 4 + SessionStore::kTakeSlackBytes);
+  EXPECT_LT(needed, 64 * 2 * per_frame * 5 / 4 + SessionStore::kTakeSlackBytes + (4u << 20));
+  const auto space = fs::space(info->path);
+  if (space.available >= needed) GTEST_SKIP() << "this file system has " << space.available << " bytes free";
+  auto r = store_.beginTake(h);
+  ASSERT_FALSE(r);
+  EXPECT_EQ(r.error().code, ErrorCode::Storage);
+  EXPECT_EQ(r.error().reason, "disk_full");
+  EXPECT_NE(r.error().message.find(std::to_string(needed) + " bytes"), std::string::npos) << r.error().message;
+  EXPECT_NE(r.error().message.find(" free"), std::string::npos) << r.error().message;
+  EXPECT_FALSE(fs::exists(info->path / "takes"));
+  EXPECT_EQ(readJsonFile(info->path / "session.json")["takes"].size(), 0u);
+  // A take that fits starts, holding room for its final manifest until it ends.
+  auto ok = begin("smile");
+  ASSERT_TRUE(ok);
+  EXPECT_GE(fs::file_size(ok->path() / ".manifest-reserve"), 64u << 10);
+  ASSERT_TRUE(ok->finish("complete", json::object()));
+  EXPECT_FALSE(fs::exists(ok->path() / ".manifest-reserve"));
+}
+
+TEST_F(StoreTest, FilesAndDirectoriesGetThePolicysModes) {
+  const FileModes before = fileModes();
+  const mode_t old_umask = ::umask(022);  // the policy, not the umask, decides
+  ASSERT_TRUE(store_.init());
+  auto info = store_.openSession("emily", json::object());
+  ASSERT_TRUE(info);
+  {
+    auto rec = begin("smile");
+    ASSERT_TRUE(rec);
+    rec->addShot(shot(0, "dark", "cross"), nullptr);
+    ASSERT_TRUE(rec->finish("complete", json::object()));
+  }
+  std::size_t files = 0, dirs = 0;
+  for (const auto& e : fs::recursive_directory_iterator(root())) {
+    const auto mode = static_cast<unsigned>(fs::status(e.path()).permissions()) & 07777u;
+    if (e.is_directory()) {
+      EXPECT_EQ(mode, 0750u) << e.path();
+      ++dirs;
+    } else {
+      EXPECT_EQ(mode, 0640u) << e.path();
+      ++files;
+    }
+  }
+  EXPECT_GE(files, 4u);  // lock, session.json, take.json, two frames
+  EXPECT_GE(dirs, 5u);
+  // Another policy (a group-shared stage).
+  setFileModes({0660, 02770, static_cast<gid_t>(-1)});
+  ASSERT_TRUE(makeDirectories(root() / "shared/a"));
+  ASSERT_TRUE(writeFileAtomic(root() / "shared/a/f", "x", false));
+  EXPECT_EQ(static_cast<unsigned>(fs::status(root() / "shared").permissions()) & 0777u, 0770u);
+  EXPECT_TRUE((fs::status(root() / "shared/a").permissions() & fs::perms::set_gid) != fs::perms::none);
+  EXPECT_EQ(static_cast<unsigned>(fs::status(root() / "shared/a/f").permissions()), 0660u);
+  setFileModes(before);
+  ::umask(old_umask);
 }
 
 }  // namespace

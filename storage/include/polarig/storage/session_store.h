@@ -101,10 +101,26 @@ class SessionStore {
   SessionStore(std::filesystem::path root, FrameWriter& writer);  // root made absolute
 
   // Checks that the root exists (creating it) and is writable (a Storage error
-  // naming the root otherwise); marks any take left "capturing" by a killed
-  // daemon as "interrupted" (take.json and session.json), marks sessions left
-  // open as closed, and removes temporary files of dead processes.
+  // naming the root otherwise), and takes the root for this process: a POSIX
+  // record lock on <root>/polarigd.lock, held until the store is destroyed
+  // (NotAllowed "storage_locked", naming the holder's pid, if another
+  // process holds it; nothing is touched then). Then recovers what a killed
+  // daemon left (docs/session-format.md, "Crash recovery"): a take left
+  // "capturing" ends with the status and error session.json recorded for it,
+  // else "interrupted"; frames on disk that its manifest does not name are
+  // listed in "unlisted_frames"; temporary files of dead processes, space
+  // reserves and reconstruction temporaries (recon/.<camera>.tmp-*) are
+  // removed; sessions left open are closed. Complete takes whose qc is still
+  // "pending" are listed by takesAwaitingQc() for the caller to resolve.
   Status init();
+  // Complete takes found by init() with qc {"state": "pending"}: their
+  // reconstruction never ended. The caller re-queues each or marks it
+  // skipped (setTakeQc); until then capture.wait reports pending.
+  struct TakeRef {
+    std::string take_id;
+    std::filesystem::path dir;
+  };
+  const std::vector<TakeRef>& takesAwaitingQc() const { return awaiting_qc_; }
   const std::filesystem::path& root() const { return root_; }
 
   // meta: {operator?, notes?, ...}; other keys are stored too. NotAllowed
@@ -125,8 +141,17 @@ class SessionStore {
   Result<std::filesystem::path> takePath(const std::string& take_id) const;
 
   // Creates takes/<NNN-expression>/frames/<camera>/ in the open session and
-  // its first manifest. NotAllowed "no_session"; InvalidParams "invalid_name".
+  // its first manifest. NotAllowed "no_session"; InvalidParams "invalid_name";
+  // Storage "disk_full", with nothing created, when the file system holding
+  // the session has less free space than takeBytesNeeded(header).
   Result<std::unique_ptr<TakeRecorder>> beginTake(const TakeHeader& header);
+  // What a take needs on disk before it may start: every protocol shot's
+  // frame from every camera (header.protocol.shots x header.cameras, each
+  // frame at its encoded size for the writer's format: PGM exact, PNG and
+  // TIFF at their uncompressed bound), plus a quarter for re-shoots, plus
+  // the manifest reserve, plus kTakeSlackBytes.
+  std::uint64_t takeBytesNeeded(const TakeHeader& header) const;
+  static constexpr std::uint64_t kTakeSlackBytes = 16u << 20;
   // Records a take's final status in the session manifest. finish() already
   // does this; kept for callers that end a take without a recorder.
   Status takeEnded(const std::string& take_id, const std::string& status);
@@ -141,6 +166,13 @@ class SessionStore {
   std::filesystem::path root_;
   FrameWriter& writer_;
   std::shared_ptr<Impl> impl_;
+  int lock_fd_ = -1;
+  std::vector<TakeRef> awaiting_qc_;
+
+ public:
+  ~SessionStore();
+  SessionStore(const SessionStore&) = delete;
+  SessionStore& operator=(const SessionStore&) = delete;
 };
 
 }  // namespace polarig::storage
