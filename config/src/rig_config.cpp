@@ -1,8 +1,11 @@
 #include "polarig/config/rig_config.h"
 
+#include <grp.h>
+
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
+#include <map>
 #include <set>
 #include <sstream>
 
@@ -88,6 +91,37 @@ class Fields {
   std::string path_;
   std::set<std::string> seen_;
 };
+
+// "0640": an octal mode given as a string (JSON has no octal numbers).
+// `must` is what the daemon itself needs (owner read/write, and for
+// directories owner search).
+mode_t parseMode(Fields& f, const std::string& key, mode_t dflt, mode_t must) {
+  char buf[8];
+  std::snprintf(buf, sizeof buf, "0%o", static_cast<unsigned>(dflt));
+  const std::string text = f.str(key, std::string(buf));
+  if (text.size() < 3 || text.size() > 4 || text.find_first_not_of("01234567") != std::string::npos)
+    f.fail(key, "must be an octal mode of 3 or 4 digits as a string, e.g. \"" + std::string(buf) + "\" (is \"" +
+                    text + "\")");
+  const auto mode = static_cast<mode_t>(std::stoul(text, nullptr, 8));
+  if ((mode & must) != must) {
+    std::snprintf(buf, sizeof buf, "0%o", static_cast<unsigned>(must));
+    f.fail(key, "must give the owner at least " + std::string(buf) + " (polarigd reads and rewrites what it stores)");
+  }
+  if (mode & 0002) f.fail(key, "must not let every local user write (the o+w bit)");
+  return mode;
+}
+
+gid_t parseGroup(Fields& f, const std::string& key, std::string& name) {
+  name = f.str(key, std::string());
+  if (name.empty()) return static_cast<gid_t>(-1);
+  if (name.find_first_not_of("0123456789") == std::string::npos) return static_cast<gid_t>(std::stoul(name));
+  std::vector<char> buf(16384);
+  group gr{};
+  group* found = nullptr;
+  if (::getgrnam_r(name.c_str(), &gr, buf.data(), buf.size(), &found) != 0 || !found)
+    f.fail(key, "names no group on this system (\"" + name + "\"); give a group name or a numeric gid");
+  return found->gr_gid;
+}
 
 std::string indexed(const std::string& path, std::size_t i) {
   return path + "[" + std::to_string(i) + "]";
@@ -252,6 +286,10 @@ std::vector<Vec3> fibonacciSphere(int count) {
 }
 
 CaptureProtocol parseProtocol(const json& j, const std::string& source, int led_count) {
+  return parseProtocol(j, source, fibonacciSphere(led_count));
+}
+
+CaptureProtocol parseProtocol(const json& j, const std::string& source, const std::vector<Vec3>& leds) {
   Fields f(j, source, "");
   CaptureProtocol p;
   const std::string format = f.str("format", std::string("polarig.protocol/1"));
@@ -259,16 +297,57 @@ CaptureProtocol parseProtocol(const json& j, const std::string& source, int led_
   p.name = f.str("name");
   if (!isValidName(p.name)) f.fail("name", "must be 1-64 of [A-Za-z0-9._-], not starting with . or -");
   p.description = f.str("description", std::string());
+  // point:N may name an LED of a reference layout instead of the rig's own:
+  // each is then the rig LED nearest in direction to LED N of that layout.
+  std::vector<Vec3> layout;
+  std::string layout_name;
+  if (f.has("led_layout")) {
+    Fields l(f.raw("led_layout"), source, "led_layout");
+    if (l.str("layout") != "fibonacci") l.fail("layout", "must be \"fibonacci\"");
+    const int count = l.integer("count", std::nullopt, 1, 100000);
+    l.noOthers();
+    layout = fibonacciSphere(count);
+    layout_name = "the " + std::to_string(count) + "-LED Fibonacci sphere";
+  }
+  const int led_count = static_cast<int>(leds.size());
   if (!f.has("shots") || !f.raw("shots").is_array() || f.raw("shots").empty())
     f.fail("shots", "must be a non-empty list of {pattern, polarization}");
   const json& shots = f.raw("shots");
   if (shots.size() > 99) f.fail("shots", "at most 99 shots (file names carry two digits)");
+  std::map<int, int> chosen;  // rig LED -> layout LED, to refuse two points on one LED
   for (std::size_t i = 0; i < shots.size(); ++i) {
     Fields s(shots[i], source, indexed("shots", i));
     ShotSpec spec;
-    auto pattern = parsePattern(s.str("pattern"), led_count);
-    if (!pattern) s.fail("pattern", pattern.error().message);
+    const std::string text = s.str("pattern");
+    auto pattern = parsePattern(text, layout.empty() ? led_count : static_cast<int>(layout.size()));
+    if (!pattern) {
+      if (layout.empty())
+        s.fail("pattern", pattern.error().message +
+                              "; give the LED index of this rig, or add \"led_layout\" to name LEDs of a reference layout");
+      s.fail("pattern", pattern.error().message + " (an LED of " + layout_name + ", the protocol's led_layout)");
+    }
     spec.pattern = pattern.value();
+    if (!layout.empty() && spec.pattern.kind == Pattern::Kind::Point) {
+      const Vec3& want = layout[static_cast<std::size_t>(spec.pattern.led)];
+      int best = -1;
+      double best_dot = -2;
+      for (int k = 0; k < led_count; ++k) {
+        const Vec3& w = leds[static_cast<std::size_t>(k)];
+        const double dot = w[0] * want[0] + w[1] * want[1] + w[2] * want[2];
+        if (dot > best_dot) {
+          best_dot = dot;
+          best = k;
+        }
+      }
+      if (best < 0) s.fail("pattern", "the rig has no LEDs");
+      auto [it, fresh] = chosen.emplace(best, spec.pattern.led);
+      if (!fresh && it->second != spec.pattern.led)
+        s.fail("pattern", text + " and point:" + std::to_string(it->second) + " of " + layout_name +
+                              " are both nearest to LED " + std::to_string(best) + " of this rig's " +
+                              std::to_string(led_count) + "; give this rig a protocol that names its own LEDs "
+                              "(a same-named entry in \"protocols\" replaces this one)");
+      spec.pattern = Pattern::point(best);
+    }
     auto pol = parsePolarization(s.str("polarization"));
     if (!pol) s.fail("polarization", "must be \"cross\" or \"parallel\"");
     spec.polarization = *pol;
@@ -280,12 +359,22 @@ CaptureProtocol parseProtocol(const json& j, const std::string& source, int led_
 }
 
 std::map<std::string, CaptureProtocol> shippedProtocols(int led_count) {
+  return shippedProtocols(fibonacciSphere(led_count));
+}
+
+std::map<std::string, CaptureProtocol> shippedProtocols(const std::vector<Vec3>& leds) {
   std::map<std::string, CaptureProtocol> out;
   for (const EmbeddedFile& e : embeddedFiles()) {
     if (e.name == "rig.sim.json") continue;
     const std::string source = "<shipped protocol " + std::string(e.name) + ">";
-    CaptureProtocol p = parseProtocol(parseJsonText(std::string(e.text), source), source, led_count);
-    out[p.name] = p;
+    try {
+      CaptureProtocol p = parseProtocol(parseJsonText(std::string(e.text), source), source, leds);
+      out[p.name] = p;
+    } catch (const ConfigError&) {
+      // A shipped protocol this rig cannot light (fewer LEDs than it has
+      // points) is left out, not a reason to refuse the rig; naming it as
+      // the default or in capture.start then says it is unknown.
+    }
   }
   return out;
 }
@@ -316,6 +405,9 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
       s.fail("frame_format", "must be pgm, png or tiff");
     rig.storage.writer_threads = s.integer("writer_threads", 2, 1, 64);
     rig.storage.sync = s.boolean("sync", true);
+    rig.storage.file_mode = parseMode(s, "file_mode", 0640, 0600);
+    rig.storage.dir_mode = parseMode(s, "dir_mode", 0750, 0700);
+    rig.storage.group = parseGroup(s, "group", rig.storage.group_name);
     s.noOthers();
   } else {
     rig.storage.root = expandHome("~/polarig-data", base_dir);
@@ -335,8 +427,7 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     rig.sequencer = parseSequencer(s);
   }
 
-  const int led_count = static_cast<int>(rig.leds.size());
-  rig.protocols = shippedProtocols(led_count);
+  rig.protocols = shippedProtocols(rig.leds);
   if (top.has("protocols")) {
     const json& list = top.raw("protocols");
     if (!list.is_array()) top.fail("protocols", "must be a list of protocol files or objects");
@@ -345,9 +436,9 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
       CaptureProtocol p;
       if (list[i].is_string()) {
         const fs::path file = expandHome(list[i].get<std::string>(), base_dir);
-        p = parseProtocol(parseJsonText(readText(file, field), file.string()), file.string(), led_count);
+        p = parseProtocol(parseJsonText(readText(file, field), file.string()), file.string(), rig.leds);
       } else {
-        p = parseProtocol(list[i], source + ": " + field, led_count);
+        p = parseProtocol(list[i], source + ": " + field, rig.leds);
       }
       rig.protocols[p.name] = p;
     }

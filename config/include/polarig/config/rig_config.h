@@ -4,6 +4,8 @@
 // Thread-safety: reentrant.
 #pragma once
 
+#include <sys/types.h>
+
 #include <filesystem>
 #include <map>
 #include <optional>
@@ -35,6 +37,11 @@ struct StorageConfig {
   std::string frame_format = "pgm";  // pgm | png | tiff
   int writer_threads = 2;
   bool sync = true;
+  // Mode and group of every file and directory polarigd creates under root.
+  mode_t file_mode = 0640;
+  mode_t dir_mode = 0750;
+  gid_t group = static_cast<gid_t>(-1);  // -1: the daemon's own group
+  std::string group_name;                // as given in the config
 };
 
 struct ServerConfig {
@@ -69,9 +76,16 @@ RigConfig loadRigFile(const std::filesystem::path& file);
 // Parses rig JSON text; `source` names it in errors; `base_dir` resolves paths.
 RigConfig parseRig(const std::string& text, const std::string& source,
                    const std::filesystem::path& base_dir);
-// One protocol JSON document. `led_count` bounds point:N.
+// One protocol JSON document for a rig with these LED directions: point:N
+// names LED N of the rig, or, when the protocol has "led_layout", LED N of
+// that reference layout, lit as the rig LED nearest to it in direction (two
+// points on one rig LED are an error naming both).
+CaptureProtocol parseProtocol(const nlohmann::json& j, const std::string& source, const std::vector<Vec3>& leds);
+// The same for a rig whose LEDs are the Fibonacci sphere of `led_count`.
 CaptureProtocol parseProtocol(const nlohmann::json& j, const std::string& source, int led_count);
-// The three shipped protocols (config/protocols/*.json, compiled in).
+// The shipped protocols (config/protocols/*.json, compiled in) that this rig
+// can light; one it cannot (e.g. lambertian-3 on a rig of two LEDs) is left out.
+std::map<std::string, CaptureProtocol> shippedProtocols(const std::vector<Vec3>& leds);
 std::map<std::string, CaptureProtocol> shippedProtocols(int led_count);
 
 // Deterministic, near-uniform LED directions on the sphere (Fibonacci lattice).

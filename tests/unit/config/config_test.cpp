@@ -1,0 +1,136 @@
+// The rig config fails at load, naming the file and the field: protocols
+// against the rig's LEDs, storage modes and group.
+#include "polarig/config/rig_config.h"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+
+namespace polarig::config {
+namespace {
+
+using nlohmann::json;
+
+// The embedded sim rig with its LEDs and storage section replaced.
+json rigJson(const json& leds, const json& storage = json::object()) {
+  json j = {{"name", "test"}, {"leds", leds}};
+  j["devices"] = json::array();
+  const json cal = {{"width", 64}, {"height", 48}, {"fx", 100}, {"fy", 100}};
+  j["devices"].push_back({{"id", "cam0"}, {"kind", "camera"}, {"backend", "sim"}, {"calibration", cal}});
+  j["devices"].push_back({{"id", "light"}, {"kind", "light"}, {"backend", "sim"}});
+  j["devices"].push_back({{"id", "pol"}, {"kind", "polarizer"}, {"backend", "sim"}});
+  j["devices"].push_back({{"id", "trig"}, {"kind", "trigger"}, {"backend", "sim"}});
+  json st = {{"root", "/tmp/polarig-config-test"}};
+  st.update(storage);
+  j["storage"] = st;
+  return j;
+}
+
+RigConfig parse(const json& j) { return parseRig(j.dump(), "/etc/polarig/rig.json", "/etc/polarig"); }
+
+std::string errorOf(const json& j) {
+  try {
+    parse(j);
+  } catch (const ConfigError& e) {
+    return e.what();
+  }
+  return "";
+}
+
+double angleDeg(const Vec3& a, const Vec3& b) {
+  return std::acos(std::min(1.0, a[0] * b[0] + a[1] * b[1] + a[2] * b[2])) * 180.0 / M_PI;
+}
+
+TEST(ConfigProtocols, Lambertian3NamesTheDefaultSpheresLedsOnTheDefaultSphere) {
+  const RigConfig rig = parse(rigJson({{"layout", "fibonacci"}, {"count", 156}}));
+  const CaptureProtocol& p = rig.protocols.at("lambertian-3");
+  ASSERT_EQ(p.shots.size(), 3u);
+  EXPECT_EQ(p.shots[0].pattern.name(), "point:48");
+  EXPECT_EQ(p.shots[1].pattern.name(), "point:58");
+  EXPECT_EQ(p.shots[2].pattern.name(), "point:121");
+}
+
+TEST(ConfigProtocols, Lambertian3ChoosesTheNearestLedsOnASmallerRig) {
+  // 40 LEDs: point:121 does not exist; the rig's LEDs nearest to the three
+  // directions are used, each within the lattice's spacing (~32 deg here).
+  const RigConfig rig = parse(rigJson({{"layout", "fibonacci"}, {"count", 40}}));
+  const CaptureProtocol& p = rig.protocols.at("lambertian-3");
+  const auto reference = fibonacciSphere(156);
+  const int wanted[3] = {48, 58, 121};
+  for (int i = 0; i < 3; ++i) {
+    ASSERT_EQ(p.shots[static_cast<std::size_t>(i)].pattern.kind, Pattern::Kind::Point);
+    const int led = p.shots[static_cast<std::size_t>(i)].pattern.led;
+    ASSERT_LT(led, 40);
+    EXPECT_LT(angleDeg(rig.leds[static_cast<std::size_t>(led)], reference[static_cast<std::size_t>(wanted[i])]), 25.0)
+        << "shot " << i << " LED " << led;
+    // No other rig LED is closer.
+    for (std::size_t k = 0; k < rig.leds.size(); ++k)
+      EXPECT_GE(angleDeg(rig.leds[k], reference[static_cast<std::size_t>(wanted[i])]) + 1e-9,
+                angleDeg(rig.leds[static_cast<std::size_t>(led)], reference[static_cast<std::size_t>(wanted[i])]));
+  }
+  EXPECT_NE(p.shots[0].pattern.led, p.shots[1].pattern.led);
+  EXPECT_NE(p.shots[1].pattern.led, p.shots[2].pattern.led);
+}
+
+TEST(ConfigProtocols, ARigTooSparseForLambertian3StillLoadsWithoutIt) {
+  const RigConfig rig = parse(rigJson(json::array({{0, 1, 0}, {0, -1, 0}})));
+  EXPECT_FALSE(rig.protocols.count("lambertian-3"));
+  EXPECT_TRUE(rig.protocols.count("polarized-gradient-15"));
+  // Naming it as the default then says so.
+  json j = rigJson(json::array({{0, 1, 0}, {0, -1, 0}}));
+  j["default_protocol"] = "lambertian-3";
+  EXPECT_NE(errorOf(j).find("/etc/polarig/rig.json: default_protocol: names no known protocol"), std::string::npos)
+      << errorOf(j);
+  // A protocol naming two layout LEDs that land on one rig LED names both.
+  j = rigJson(json::array({{0, 1, 0}, {0, -1, 0}}));
+  j["protocols"] = json::array({{{"name", "two"},
+                                 {"led_layout", {{"layout", "fibonacci"}, {"count", 156}}},
+                                 {"shots", {{{"pattern", "point:0"}, {"polarization", "cross"}},
+                                            {{"pattern", "point:1"}, {"polarization", "cross"}}}}}});
+  const std::string e = errorOf(j);
+  EXPECT_NE(e.find("protocols[0]: shots[1].pattern: point:1 and point:0 of the 156-LED Fibonacci sphere are both "
+                   "nearest to LED 0"),
+            std::string::npos)
+      << e;
+}
+
+TEST(ConfigProtocols, APointTheRigLacksFailsAtLoadNamingFileAndField) {
+  json j = rigJson({{"layout", "fibonacci"}, {"count", 100}});
+  j["protocols"] = json::array({{{"name", "mine"}, {"shots", {{{"pattern", "point:120"}, {"polarization", "cross"}}}}}});
+  const std::string e = errorOf(j);
+  EXPECT_NE(e.find("/etc/polarig/rig.json: protocols[0]: shots[0].pattern: unknown light pattern \"point:120\": the "
+                   "rig has 100 LEDs"),
+            std::string::npos)
+      << e;
+}
+
+TEST(ConfigStorage, ModesDefaultToOwnerAndGroupOnly) {
+  const RigConfig rig = parse(rigJson({{"layout", "fibonacci"}, {"count", 156}}));
+  EXPECT_EQ(rig.storage.file_mode, 0640u);
+  EXPECT_EQ(rig.storage.dir_mode, 0750u);
+  EXPECT_EQ(rig.storage.group, static_cast<gid_t>(-1));
+  const RigConfig shared = parse(
+      rigJson({{"layout", "fibonacci"}, {"count", 156}}, {{"file_mode", "0660"}, {"dir_mode", "2770"}, {"group", "0"}}));
+  EXPECT_EQ(shared.storage.file_mode, 0660u);
+  EXPECT_EQ(shared.storage.dir_mode, 02770u);
+  EXPECT_EQ(shared.storage.group, 0u);
+}
+
+TEST(ConfigStorage, BadModesAndGroupsNameTheField) {
+  const json leds = {{"layout", "fibonacci"}, {"count", 156}};
+  const auto err = [&](const json& storage) { return errorOf(rigJson(leds, storage)); };
+  EXPECT_NE(err({{"file_mode", "64x"}}).find("/etc/polarig/rig.json: storage.file_mode: must be an octal mode"),
+            std::string::npos);
+  EXPECT_NE(err({{"file_mode", 640}}).find("storage.file_mode: must be a string"), std::string::npos);
+  EXPECT_NE(err({{"file_mode", "0400"}}).find("storage.file_mode: must give the owner at least 0600"),
+            std::string::npos);
+  EXPECT_NE(err({{"dir_mode", "0777"}}).find("storage.dir_mode: must not let every local user write"),
+            std::string::npos);
+  EXPECT_NE(err({{"dir_mode", "0600"}}).find("storage.dir_mode: must give the owner at least 0700"),
+            std::string::npos);
+  EXPECT_NE(err({{"group", "no-such-group-polarig"}}).find("storage.group: names no group on this system"),
+            std::string::npos);
+}
+
+}  // namespace
+}  // namespace polarig::config
