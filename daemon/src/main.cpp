@@ -1,7 +1,14 @@
 // polarigd: the capture daemon. Loads the rig (the embedded simulated rig by
-// default), opens its devices, and serves PROTOCOL.md on a Unix socket until
-// SIGTERM or SIGINT, when the take in progress ends "interrupted" and
-// everything written stays.
+// default), takes its storage root, opens its devices, and then serves
+// PROTOCOL.md on a Unix socket until SIGTERM or SIGINT, when the take in
+// progress ends "interrupted" and everything written stays. Exit status:
+// 0 after a clean stop, 2 for a config, device or storage-lock problem at
+// start-up (the message names the file and field), 1 for anything else.
+#include <sys/socket.h>
+#include <sys/stat.h>
+#include <sys/un.h>
+#include <unistd.h>
+
 #include <csignal>
 #include <cstdio>
 #include <iostream>
@@ -14,6 +21,7 @@
 #include "capture_service.h"
 #include "hardware.h"
 #include "methods.h"
+#include "polarig/common/files.h"
 #include "polarig/common/socket_path.h"
 #include "polarig/config/rig_config.h"
 #include "polarig/drivers/link_supervisor.h"
@@ -41,6 +49,52 @@ polarig::reconstruction::ReconOptions reconOptions(const polarig::config::RigCon
   return o;
 }
 
+// True if a daemon answers on `path` already: checked before the devices are
+// touched, so a second daemon on the same socket changes nothing. (The
+// server checks again when it binds.)
+bool socketAnswers(const std::string& path) {
+  if (path.size() >= sizeof(sockaddr_un::sun_path)) return false;
+  const int fd = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) return false;
+  sockaddr_un addr{};
+  addr.sun_family = AF_UNIX;
+  std::snprintf(addr.sun_path, sizeof addr.sun_path, "%s", path.c_str());
+  const bool answers = ::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) == 0;
+  ::close(fd);
+  return answers;
+}
+
+// Where a device comes from in the config, for start-up errors:
+// "/etc/polarig/rig.json: devices[2] (camera cam0, backend aravis)".
+std::string deviceWhere(const polarig::config::RigConfig& cfg, const std::string& id) {
+  for (const auto& d : cfg.devices)
+    if (d.id == id) return d.where + " (" + polarig::drivers::toString(d.kind) + " " + d.id + ", backend " + d.backend + ")";
+  return cfg.source + ": device " + id;
+}
+
+const char* signalName(int sig) {
+  switch (sig) {
+    case SIGTERM: return "SIGTERM";
+    case SIGINT: return "SIGINT";
+    case SIGHUP: return "SIGHUP";
+    case SIGUSR1: return "SIGUSR1";
+    case SIGUSR2: return "SIGUSR2";
+    case SIGTSTP: return "SIGTSTP";
+    default: return "signal";
+  }
+}
+
+// One line an operator can read in the log (SIGUSR1).
+std::string statusLine(const nlohmann::json& st) {
+  std::string line = "state " + st.value("state", std::string("?"));
+  if (st["take"].is_object())
+    line += ", take " + st["take"].value("take_id", std::string()) + " shot " +
+            std::to_string(st["take"].value("shot", 0)) + "/" + std::to_string(st["take"].value("shots", 0));
+  if (st["session"].is_object()) line += ", session " + st["session"].value("session_id", std::string());
+  line += ", counters " + st.value("counters", nlohmann::json::object()).dump();
+  return line;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -60,13 +114,18 @@ int main(int argc, char** argv) {
   spdlog::set_level(spdlog::level::from_str(log_level));
   spdlog::set_pattern("%Y-%m-%d %H:%M:%S.%e %^%l%$ %v");
 
-  // Block the stop signals before any thread starts, so only sigwait sees them.
-  sigset_t stop_signals;
-  sigemptyset(&stop_signals);
-  sigaddset(&stop_signals, SIGTERM);
-  sigaddset(&stop_signals, SIGINT);
-  pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
-  std::signal(SIGPIPE, SIG_IGN);
+  // Block the signals an operator or a service manager sends by habit before
+  // any thread starts, so only the sigwait loop below sees them and none of
+  // them kills a take by its default action (docs/cli.md, "Signals").
+  sigset_t handled_signals;
+  sigemptyset(&handled_signals);
+  for (int sig : {SIGTERM, SIGINT, SIGHUP, SIGUSR1, SIGUSR2, SIGTSTP}) sigaddset(&handled_signals, sig);
+  pthread_sigmask(SIG_BLOCK, &handled_signals, nullptr);
+  std::signal(SIGPIPE, SIG_IGN);  // a client gone mid-answer is an EPIPE, not a death
+  // A daemon started from a terminal and put in the background must not stop
+  // when it writes its log there.
+  std::signal(SIGTTOU, SIG_IGN);
+  std::signal(SIGTTIN, SIG_IGN);
 
   config::RigConfig cfg;
   try {
@@ -79,6 +138,24 @@ int main(int argc, char** argv) {
   if (!storage_flag.empty()) cfg.storage.root = std::filesystem::absolute(storage_flag).lexically_normal();
   const std::string socket_path = resolveSocketPath(socket_flag, cfg.server.socket);
 
+  // Who may read the captures: every file and directory polarigd creates,
+  // and (through the umask) what libraries write for it.
+  setFileModes({cfg.storage.file_mode, cfg.storage.dir_mode, cfg.storage.group});
+  ::umask(~cfg.storage.dir_mode & 0777);
+
+  // The storage root first: a second daemon on the same root stops here,
+  // before it has recovered (rewritten) anything or opened a device.
+  auto format = storage::parseFrameFormat(cfg.storage.frame_format);
+  if (!format) return fail("bad config: " + format.error().message, 2);
+  storage::FrameWriter writer({format.value(), cfg.storage.writer_threads, cfg.storage.sync});
+  storage::SessionStore store(cfg.storage.root, writer);
+  if (auto st = store.init(); !st) {
+    if (st.error().reason == "storage_locked") return fail(st.error().message, 2);
+    return fail("storage not writable: " + st.error().message);
+  }
+  if (socketAnswers(socket_path))
+    return fail("another polarigd is running on " + socket_path + "; stop it or choose another --socket");
+
   drivers::BackendRegistry registry;
   Clock& clock = SteadyClock::instance();
   auto world = sim::registerBackends(registry, clock, cfg.leds, cfg.sim);
@@ -90,26 +167,40 @@ int main(int argc, char** argv) {
   auto rig = drivers::Rig::build(cfg.devices, cfg.leds, registry);
   if (!rig) return fail("bad config: " + rig.error().message, 2);
 
-  auto format = storage::parseFrameFormat(cfg.storage.frame_format);
-  if (!format) return fail("bad config: " + format.error().message, 2);
-  storage::FrameWriter writer({format.value(), cfg.storage.writer_threads, cfg.storage.sync});
-  storage::SessionStore store(cfg.storage.root, writer);
-  if (auto st = store.init(); !st) return fail("storage not writable: " + st.error().message);
+  // The rig is ready before the socket appears: a script that waits for the
+  // socket never races a device that cannot start.
+  if (auto st = rig.value()->openAll(); !st) {
+    rig.value()->closeAll();
+    return fail("device " + deviceWhere(cfg, st.error().device) + " cannot start: " + st.error().message, 2);
+  }
+  // A light controller that reports how many LEDs it drives must drive the
+  // rig's: found here, not at the first shot after the re-shoots.
+  {
+    drivers::Light& light = rig.value()->light();
+    const nlohmann::json info = light.describe().value("info", nlohmann::json::object());
+    const auto count = info.value("led_count", 0);
+    if (count > 0 && static_cast<std::size_t>(count) != cfg.leds.size()) {
+      rig.value()->closeAll();
+      return fail("device " + deviceWhere(cfg, light.id()) + " drives " + std::to_string(count) +
+                      " LEDs, the rig config's \"leds\" has " + std::to_string(cfg.leds.size()) +
+                      " (" + cfg.source + ": leds); make them agree",
+                  2);
+    }
+  }
+  sequencer::Sequencer seq(*rig.value(), clock, cfg.sequencer);
+  if (auto st = seq.start(); !st) {
+    rig.value()->closeAll();
+    return fail("cannot start acquisition: " + st.error().message);
+  }
 
   protocol::ServerOptions sopts;
   sopts.socket_path = socket_path;
   sopts.event_buffer = cfg.server.event_buffer;
   protocol::Server server(sopts);
-  if (auto st = server.listen(); !st) return fail(st.error().message);
-
-  if (auto st = rig.value()->openAll(); !st) {
-    server.stop();
-    return fail("device " + st.error().device + " cannot start: " + st.error().message);
-  }
-  sequencer::Sequencer seq(*rig.value(), clock, cfg.sequencer);
-  if (auto st = seq.start(); !st) {
-    server.stop();
-    return fail("cannot start acquisition: " + st.error().message);
+  if (auto st = server.listen(); !st) {
+    seq.shutdown();
+    rig.value()->closeAll();
+    return fail(st.error().message);
   }
 
   daemon::CaptureService service(cfg, *rig.value(), seq, store, writer,
@@ -133,6 +224,16 @@ int main(int argc, char** argv) {
         });
     service.setReconstruction(recon.get());
   }
+  // Complete takes of an earlier run whose reconstruction never ended
+  // (killed meanwhile): reconstructed again, or their qc says why not.
+  for (const auto& t : store.takesAwaitingQc()) {
+    if (recon) {
+      spdlog::info("[{}] reconstruction of an earlier run never ended; queued again", t.take_id);
+      recon->submit(t.take_id, t.dir);
+    } else if (auto st = store.setTakeQc(t.dir, {{"state", "skipped"}, {"reason", "reconstruction_off"}}); !st) {
+      spdlog::error("[{}] qc not recorded: {}", t.take_id, st.error().message);
+    }
+  }
   for (drivers::Device* d : rig.value()->all())
     d->setStateListener([&service](const std::string& id, drivers::DeviceState s, const std::string& why) {
       service.onDeviceState(id, s, why);
@@ -146,9 +247,36 @@ int main(int argc, char** argv) {
                cfg.name, rig.value()->allSimulated() ? "simulated" : "hardware",
                rig.value()->cameras().size(), socket_path, cfg.storage.root.string());
 
+  const auto configured_level = spdlog::get_level();
   int sig = 0;
-  sigwait(&stop_signals, &sig);
-  spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  for (;;) {
+    if (sigwait(&handled_signals, &sig) != 0) continue;
+    if (sig == SIGTERM || sig == SIGINT) break;
+    switch (sig) {
+      case SIGHUP:
+        // A config re-read mid-run would change devices under a take; the
+        // config is read once, at start.
+        spdlog::warn("SIGHUP: polarigd does not reload its config while running (a take in progress goes on); "
+                     "restart it to apply changes to {}", cfg.source);
+        break;
+      case SIGUSR1:
+        if (auto st = service.rigStatus()) spdlog::info("SIGUSR1: {}", statusLine(st.value()));
+        break;
+      case SIGUSR2: {
+        // Toggles between the --log-level and one step more detail (debug;
+        // info when started at debug or trace).
+        const auto detailed = configured_level >= spdlog::level::info ? spdlog::level::debug : spdlog::level::info;
+        spdlog::set_level(spdlog::get_level() == configured_level ? detailed : configured_level);
+        spdlog::warn("SIGUSR2: log level now {}", spdlog::level::to_string_view(spdlog::get_level()));
+        break;
+      }
+      case SIGTSTP:
+        spdlog::warn("SIGTSTP ignored: a suspended daemon would stall the take; stop polarigd with SIGTERM");
+        break;
+      default: break;
+    }
+  }
+  spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", signalName(sig));
   links.stop();
   service.shutdown(clock.now() + 10 * kSecond);
   if (recon) recon->stop();
