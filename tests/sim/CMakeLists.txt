@@ -1,12 +1,31 @@
 # The daemon plus the simulated rig, over the real socket. Each test starts
 # its own polarigd; RUN_SERIAL keeps them from fighting over two cores (timing).
-foreach(t capture faults bad_input)
+foreach(t capture faults bad_input lifecycle crash)
   add_executable(sim_${t}_test ${t}_test.cpp)
   target_link_libraries(sim_${t}_test PRIVATE polarig_client nlohmann_json::nlohmann_json
     opencv_core opencv_imgcodecs GTest::gtest GTest::gtest_main polarig_warnings)
   target_include_directories(sim_${t}_test PRIVATE ${OpenCV_INCLUDE_DIRS})
-  target_compile_definitions(sim_${t}_test PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>")
+  target_compile_definitions(sim_${t}_test PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>"
+    POLARIG_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   add_dependencies(sim_${t}_test polarigd)
+  set(labels sim)
+  if(t STREQUAL "crash")
+    set(labels "sim;crash")  # a minute of kill -9 and restart
+  endif()
   gtest_discover_tests(sim_${t}_test DISCOVERY_TIMEOUT 60
-    PROPERTIES LABELS "sim" TIMEOUT 300 RUN_SERIAL TRUE)
+    PROPERTIES LABELS "${labels}" TIMEOUT 300 RUN_SERIAL TRUE)
 endforeach()
+
+# Storage fault injection: an LD_PRELOAD shim polarigd runs under
+# (storage_fault_shim.c: ENOSPC on writes, EIO on flushes, a nearly full
+# statvfs, armed by a control file the test writes).
+add_library(storage_fault_shim SHARED storage_fault_shim.c)
+target_link_libraries(storage_fault_shim PRIVATE ${CMAKE_DL_LIBS})
+add_executable(sim_storage_faults_test storage_faults_test.cpp)
+target_link_libraries(sim_storage_faults_test PRIVATE polarig_client nlohmann_json::nlohmann_json
+  GTest::gtest GTest::gtest_main polarig_warnings)
+target_compile_definitions(sim_storage_faults_test PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>"
+  STORAGE_FAULT_SHIM="$<TARGET_FILE:storage_fault_shim>")
+add_dependencies(sim_storage_faults_test polarigd storage_fault_shim)
+gtest_discover_tests(sim_storage_faults_test DISCOVERY_TIMEOUT 60
+  PROPERTIES LABELS "sim" TIMEOUT 300 RUN_SERIAL TRUE)

@@ -97,6 +97,7 @@ class Daemon {
   }
 
   bool alive() const { return pid_ > 0 && ::kill(pid_, 0) == 0; }
+  pid_t pid() const { return pid_; }
   std::string logText() const {
     std::ifstream in(log());
     return std::string(std::istreambuf_iterator<char>(in), {});
