@@ -109,6 +109,8 @@ struct Sequencer::Impl {
     std::optional<Error> failure;  // ends the take Failed
     std::vector<char> captured;    // per protocol index
     std::vector<double> trigger_error_us;
+    std::vector<TimeNs> planned_offset_ns;  // per protocol index: the plan's trigger offset
+    std::optional<TimeNs> first_trigger_ns;  // of this take attempt, for the spread bound
     bool light_table = false;      // the light runs the take's table
     std::vector<std::size_t> table_entry;    // protocol index -> table entry (plan order)
     std::optional<std::size_t> armed_entry;  // what the next pulse shows; nullopt: unknown
@@ -135,6 +137,7 @@ struct Sequencer::Impl {
   Shoot shoot(Take& t, const Work& w);
   bool prepareLightTable(Take& t);
   std::optional<Error> readBack(Take& t, InFlight& s);
+  void checkSchedule(Take& t, const InFlight& s);
   enum class Collect { Normal, Brief };
   void collectFront(Take& t, Collect mode);
   void finalize(Take& t, InFlight&& s);
@@ -403,7 +406,11 @@ bool Sequencer::Impl::prepare(Take& t) {
   t.captured.assign(t.request.protocol.shots.size(), 0);
   t.trigger_error_us.reserve(t.request.protocol.shots.size() *
                              static_cast<std::size_t>(1 + std::max(0, options.max_retries)));
-  for (const PlannedShot& shot : t.plan.shots) t.queue.push_back({shot, 0, shot.trigger_offset_ns});
+  t.planned_offset_ns.assign(t.request.protocol.shots.size(), 0);
+  for (const PlannedShot& shot : t.plan.shots) {
+    t.queue.push_back({shot, 0, shot.trigger_offset_ns});
+    t.planned_offset_ns[static_cast<std::size_t>(shot.index)] = shot.trigger_offset_ns;
+  }
 
   if (!checkDevices(t)) return false;
   if (!prepareLightTable(t)) return false;
@@ -605,9 +612,37 @@ Sequencer::Impl::Shoot Sequencer::Impl::shoot(Take& t, const Work& w) {
     s.error = std::move(*e);  // reported when the shot is collected, its frames discarded
     s.retryable = rig.light().state() != drivers::DeviceState::Disconnected &&
                   rig.trigger().state() != drivers::DeviceState::Disconnected;
+  } else {
+    checkSchedule(t, s);
   }
   t.inflight.push_back(std::move(s));
   return Shoot::Fired;
+}
+
+// After a pulse: whether the take still keeps its schedule. Sets t.failure
+// when not; this shot's frames are then collected briefly and the take ends.
+void Sequencer::Impl::checkSchedule(Take& t, const InFlight& s) {
+  if (!t.first_trigger_ns) t.first_trigger_ns = s.trigger_ns;
+  char why[200] = "";
+  const TimeNs planned = t.started_ns + t.planned_offset_ns[static_cast<std::size_t>(s.work.shot.index)];
+  const TimeNs slip = s.trigger_ns - planned;
+  const TimeNs planned_span = t.plan.shots.back().trigger_offset_ns - t.plan.shots.front().trigger_offset_ns;
+  const TimeNs span = s.trigger_ns - *t.first_trigger_ns;
+  if (options.max_shot_slip_ns > 0 && slip > options.max_shot_slip_ns) {
+    std::snprintf(why, sizeof why, "%s fired %.1f ms later than planned (limit %.1f ms)",
+                  shotName(s.work.shot.spec, s.work.shot.index).c_str(), nsToMs(slip),
+                  nsToMs(options.max_shot_slip_ns));
+  } else if (options.max_take_spread_factor > 0 && planned_span > 0 &&
+             static_cast<double>(span) > options.max_take_spread_factor * static_cast<double>(planned_span)) {
+    std::snprintf(why, sizeof why, "its triggers span %.1f ms, %.1fx the plan's %.1f ms (limit %.1fx)", nsToMs(span),
+                  static_cast<double>(span) / static_cast<double>(planned_span), nsToMs(planned_span),
+                  options.max_take_spread_factor);
+  } else {
+    return;
+  }
+  t.failure = makeError(ErrorCode::NotAllowed, "schedule_slip",
+                        "Take " + t.request.take_id + " lost its schedule: " + why +
+                            "; the subject will have moved, capture the expression again.");
 }
 
 // Collects the oldest in-flight shot's frames and hands it on. Normal: until
@@ -666,6 +701,7 @@ void Sequencer::Impl::finalize(Take& t, InFlight&& s) {
   shot.attempt = s.work.attempt;
   shot.planned_offset_ns = s.work.planned_offset_ns.value_or(s.deadline_ns - t.started_ns);
   shot.trigger_deadline_ns = s.deadline_ns;
+  shot.planned_trigger_ns = t.started_ns + t.planned_offset_ns[static_cast<std::size_t>(shot.index)];
   shot.trigger_ns = s.trigger_ns;
   shot.take_start_ns = t.started_ns;
   if (!s.frames.empty()) {
@@ -711,6 +747,7 @@ void Sequencer::Impl::shotFailed(Take& t, const Work& w, Error e, bool retryable
 // RetryScope::Take: every shot again, planned from where the polarizer is.
 void Sequencer::Impl::restartTake(Take& t) {
   ++t.take_attempt;
+  t.first_trigger_ns.reset();  // the spread counts from the new attempt's first trigger
   for (InFlight& s : t.inflight) s.discard = true;
   t.queue.clear();
   std::fill(t.captured.begin(), t.captured.end(), 0);

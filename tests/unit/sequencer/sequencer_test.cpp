@@ -551,6 +551,97 @@ TEST_F(ManualClockSequencerTest, DeadlinesComeFromTheClock) {
   EXPECT_TRUE(lightIsDark());
 }
 
+// Steps manual time 1 ms at a time while the sequencer waits, once jumping
+// `stall` instead (a daemon stopped or starved) when `after` triggers have fired.
+void stepWithStall(ManualClock& clock, test::StubWorld& world, test::RecordingObserver& obs, std::size_t after,
+                   TimeNs stall) {
+  const auto guard = std::chrono::steady_clock::now() + std::chrono::seconds(10);
+  bool stalled = false;
+  while (!obs.outcome() && std::chrono::steady_clock::now() < guard) {
+    if (clock.waiters() == 0) {
+      std::this_thread::yield();
+      continue;
+    }
+    if (!stalled && world.triggers().size() == after) {
+      clock.advance(stall);
+      stalled = true;
+    } else {
+      clock.advance(1 * kMillisecond);
+    }
+    std::this_thread::sleep_for(std::chrono::microseconds(300));
+  }
+}
+
+TEST_F(ManualClockSequencerTest, ShotsRecordWhereThePlanPutThem) {
+  build();
+  ASSERT_TRUE(startTake());
+  stepWithStall(manual_, world_, obs_, 100, 0);  // no stall
+  ASSERT_TRUE(obs_.waitEnded(1000));
+  const TakeOutcome out = *obs_.outcome();
+  ASSERT_EQ(out.status, TakeStatus::Complete);
+  std::map<int, TimeNs> planned;
+  for (const PlannedShot& p : out.plan.shots) planned[p.index] = p.trigger_offset_ns;
+  for (const auto& s : obs_.captured()) {
+    EXPECT_EQ(s.planned_trigger_ns, out.started_ns + planned.at(s.index));
+    EXPECT_GE(s.trigger_ns, s.planned_trigger_ns);  // never early
+  }
+}
+
+TEST_F(ManualClockSequencerTest, ShotLaterThanPlannedBeyondTheBoundFailsScheduleSlip) {
+  SequencerOptions o;
+  o.poll_interval_ns = 1 * kMillisecond;
+  o.max_shot_slip_ns = 100 * kMillisecond;
+  o.max_take_spread_factor = 0;  // only the per-shot bound here
+  build({}, o);
+  ASSERT_TRUE(startTake());
+  stepWithStall(manual_, world_, obs_, 5, 150 * kMillisecond);
+  ASSERT_TRUE(obs_.waitEnded(1000));
+  const TakeOutcome out = *obs_.outcome();
+  ASSERT_EQ(out.status, TakeStatus::Failed);
+  ASSERT_TRUE(out.error);
+  EXPECT_EQ(out.error->reason, "schedule_slip");
+  EXPECT_NE(out.error->message.find("later than planned"), std::string::npos) << out.error->message;
+  EXPECT_EQ(world_.triggers().size(), 6u);  // nothing fired after the late one
+  EXPECT_TRUE(lightIsDark());
+}
+
+TEST_F(ManualClockSequencerTest, StallWithinTheBoundsStillCompletes) {
+  SequencerOptions o;
+  o.poll_interval_ns = 1 * kMillisecond;
+  o.max_shot_slip_ns = 100 * kMillisecond;
+  o.max_take_spread_factor = 4;
+  build({}, o);
+  ASSERT_TRUE(startTake());
+  stepWithStall(manual_, world_, obs_, 5, 20 * kMillisecond);
+  ASSERT_TRUE(obs_.waitEnded(1000));
+  const TakeOutcome out = *obs_.outcome();
+  ASSERT_EQ(out.status, TakeStatus::Complete);
+  const auto shots = obs_.captured();
+  ASSERT_EQ(shots.size(), 15u);
+  // Every shot after the stall carries it in its slip against the plan.
+  for (std::size_t k = 5; k < shots.size(); ++k)
+    EXPECT_GE(shots[k].trigger_ns - shots[k].planned_trigger_ns, 20 * kMillisecond) << k;
+}
+
+TEST_F(ManualClockSequencerTest, TakeSpreadBeyondTheBoundFailsScheduleSlip) {
+  SequencerOptions o;
+  o.poll_interval_ns = 1 * kMillisecond;
+  o.max_shot_slip_ns = 0;  // only the spread bound here
+  o.max_take_spread_factor = 4;
+  build({}, o);
+  ASSERT_TRUE(startTake());
+  stepWithStall(manual_, world_, obs_, 5, 3 * kSecond);  // SIGSTOP for 3 s mid-take
+  ASSERT_TRUE(obs_.waitEnded(1000));
+  const TakeOutcome out = *obs_.outcome();
+  ASSERT_EQ(out.status, TakeStatus::Failed);
+  ASSERT_TRUE(out.error);
+  EXPECT_EQ(out.error->reason, "schedule_slip");
+  EXPECT_NE(out.error->message.find("the plan's"), std::string::npos) << out.error->message;
+  EXPECT_EQ(world_.triggers().size(), 6u);  // no shot fired after the one that showed it
+  EXPECT_EQ(out.shots_retaken, 0);
+  EXPECT_TRUE(lightIsDark());
+}
+
 TEST_F(ManualClockSequencerTest, BusyUntilTimeMovesThenAbort) {
   build();
   ASSERT_TRUE(startTake());

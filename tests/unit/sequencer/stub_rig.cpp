@@ -431,6 +431,7 @@ void RecordingObserver::onShotCaptured(sequencer::ShotCapture&& shot) {
   c.trigger_ns = shot.trigger_ns;
   c.deadline_ns = shot.trigger_deadline_ns;
   c.planned_offset_ns = shot.planned_offset_ns;
+  c.planned_trigger_ns = shot.planned_trigger_ns;
   c.take_start_ns = shot.take_start_ns;
   c.skew_ns = shot.skew_ns;
   c.readback = shot.readback;

@@ -123,6 +123,7 @@ class RecordingObserver : public sequencer::TakeObserver {
     TimeNs trigger_ns = 0;
     TimeNs deadline_ns = 0;
     TimeNs planned_offset_ns = 0;
+    TimeNs planned_trigger_ns = 0;
     TimeNs take_start_ns = 0;
     TimeNs skew_ns = 0;
     nlohmann::json readback;

@@ -47,6 +47,16 @@ struct SequencerOptions {
   // each pulse the live entry is read back and a mismatch fails the shot.
   // Needs a light whose back end can sequence (Modbus with table registers).
   bool light_table = false;
+  // Schedule bounds (0: off), checked as each trigger fires; beyond either
+  // the take fails at once (reason schedule_slip): a face does not hold one
+  // expression much longer than planned, and re-shooting cannot bring the
+  // schedule back. Re-shoots count too (they take time), so these must leave
+  // room for max_retries of them.
+  // A shot's slip: its trigger time minus where the plan put it.
+  TimeNs max_shot_slip_ns = 1000 * kMillisecond;
+  // The take's triggers may span at most this times the plan's span (its
+  // first to last trigger).
+  double max_take_spread_factor = 4.0;
 };
 
 enum class TakeStatus { Complete, Failed, Aborted, Interrupted };
@@ -58,7 +68,10 @@ struct ShotCapture {
   ShotSpec spec;
   int attempt = 0;           // 0 first time, 1.. for re-shoots
   TimeNs planned_offset_ns = 0;   // plan's trigger offset from take start
-  TimeNs trigger_deadline_ns = 0; // absolute, when it should have fired
+  // Absolute: where the take's plan put this shot's trigger (re-shoots too:
+  // the original plan, not a re-timed deadline). slip = trigger_ns - this.
+  TimeNs planned_trigger_ns = 0;
+  TimeNs trigger_deadline_ns = 0; // absolute, when it should have fired (re-timed from the last trigger)
   TimeNs trigger_ns = 0;          // absolute, when it fired
   TimeNs take_start_ns = 0;
   TimeNs skew_ns = 0;             // max - min frame timestamp across cameras
