@@ -1,6 +1,7 @@
 # polarigd: joins every module. The service library is linked by the tests too.
-add_library(polarig_daemon STATIC src/capture_service.cpp src/hardware.cpp src/methods.cpp
-  src/reconstruction_worker.cpp src/worker.cpp)
+add_library(polarig_daemon STATIC src/capture_flow.cpp src/capture_service.cpp src/command_queue.cpp
+  src/hardware.cpp src/methods.cpp src/reconstruction_worker.cpp src/rig_lock.cpp src/take_results.cpp
+  src/worker.cpp)
 target_include_directories(polarig_daemon PUBLIC src)
 target_compile_definitions(polarig_daemon PUBLIC POLARIG_VERSION="${PROJECT_VERSION}")
 target_link_libraries(polarig_daemon PUBLIC polarig_config polarig_sequencer polarig_storage

@@ -1,7 +1,5 @@
 #include "capture_service.h"
 
-#include <random>
-#include <sstream>
 
 #include <spdlog/spdlog.h>
 
@@ -11,43 +9,15 @@ namespace polarig::daemon {
 
 namespace fs = std::filesystem;
 
-std::string toString(RigState s) {
-  switch (s) {
-    case RigState::Idle: return "idle";
-    case RigState::Capturing: return "capturing";
-    case RigState::Paused: return "paused";
-    case RigState::Holding: return "holding";
-    case RigState::Fault: return "fault";
-  }
-  return "idle";
-}
-
 namespace {
 
 Error notAllowed(const std::string& reason, const std::string& message) {
   return makeError(ErrorCode::NotAllowed, reason, message);
 }
 
-std::string randomHex(int bytes) {
-  std::random_device rd;
-  std::ostringstream s;
-  for (int i = 0; i < bytes; ++i) {
-    char buf[3];
-    std::snprintf(buf, sizeof buf, "%02x", rd() & 0xff);
-    s << buf;
-  }
-  return s.str();
-}
-
 std::string statusName(sequencer::TakeStatus s) { return sequencer::toString(s); }
 
 }  // namespace
-
-json CaptureService::QueueItem::toJson() const {
-  json j = {{"item_id", item_id}, {"expression", expression}, {"protocol", protocol}, {"hold", hold}};
-  if (!prompt.empty()) j["prompt"] = prompt;
-  return j;
-}
 
 struct CaptureService::TakeRun {
   std::string take_id;
@@ -55,9 +25,10 @@ struct CaptureService::TakeRun {
   std::string protocol;
   QueueItem item;        // the queue item it came from (item_id empty: capture.start)
   fs::path path;
-  std::optional<Error> storage_error;  // a shot whose frames could not be written
+  std::mutex error_mutex;
+  std::optional<Error> storage_error;  // under error_mutex: a shot whose frames could not be written
   int shots = 0;
-  int stored = 0;
+  std::atomic<int> stored{0};
   std::unique_ptr<storage::TakeRecorder> recorder;
   std::unique_ptr<Observer> observer;
 };
@@ -95,7 +66,11 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
                  {"planned_ms", nsToMs(shot.planned_offset_ns)},
                  {"actual_ms", nsToMs(shot.trigger_ns - shot.take_start_ns)},
                  {"trigger_deadline_ns", shot.trigger_deadline_ns},
+                 // Against the deadline the trigger aimed for (re-timed from the previous trigger).
                  {"trigger_error_us", static_cast<double>(shot.trigger_ns - shot.trigger_deadline_ns) / 1e3},
+                 // Against the take's plan: what the schedule lost up to this shot.
+                 {"planned_trigger_ns", shot.planned_trigger_ns},
+                 {"slip_us", static_cast<double>(shot.trigger_ns - shot.planned_trigger_ns) / 1e3},
                  {"skew_us", static_cast<double>(shot.skew_ns) / 1e3},
                  {"frame_times", frame_times}};
     if (!shot.readback.empty()) in.timing["readback"] = shot.readback;
@@ -109,7 +84,7 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
       if (error) {
         spdlog::error("[{}] shot {} not stored: {}", run->take_id, index, error->message);
         {
-          std::lock_guard<std::mutex> g(svc->mutex_);
+          std::lock_guard<std::mutex> g(run->error_mutex);
           if (!run->storage_error) run->storage_error = *error;
         }
         svc->publish_("storage.error", {{"take_id", run->take_id}, {"shot", index},
@@ -121,12 +96,9 @@ class CaptureService::Observer final : public sequencer::TakeObserver {
         frames.push_back({{"camera", f.value("camera", "")},
                           {"file", (run->path / f.value("file", "")).string()},
                           {"timestamp_ns", f.value("timestamp_ns", 0)}});
-      int done = 0;
-      {
-        std::lock_guard<std::mutex> g(svc->mutex_);
-        done = ++run->stored;
-        svc->counters_["frames_written"] += frames.size();
-      }
+      // No service lock on the writer threads: the counts are atomic.
+      const int done = ++run->stored;
+      svc->counters_.at("frames_written") += frames.size();
       svc->publish_("shot.completed", {{"take_id", run->take_id}, {"shot", index},
                                        {"shots_done", done}, {"shots", run->shots},
                                        {"pattern", pattern}, {"polarization", polarization},
@@ -157,15 +129,25 @@ CaptureService::CaptureService(const config::RigConfig& config, drivers::Rig& ri
                                sequencer::Sequencer& sequencer, storage::SessionStore& store,
                                storage::FrameWriter& writer, Publish publish)
     : config_(config), rig_(rig), sequencer_(sequencer), store_(store), writer_(writer),
-      publish_(std::move(publish)) {
+      publish_(std::move(publish)), commands_(kMaxCommandsWaiting, [this] {
+        flow_.refreshSnapshot();
+        refreshStatus();
+      }) {
   for (const char* c : {"takes_complete", "takes_failed", "takes_aborted", "takes_interrupted",
                         "frames_written"})
-    counters_[c] = 0;
-  std::lock_guard<std::mutex> g(mutex_);
-  state_ = derivedIdleStateLocked();
+    counters_.try_emplace(c);
+  refreshSession();
+  refreshStatus();
 }
 
-CaptureService::~CaptureService() { worker_.stop(); }
+CaptureService::~CaptureService() {
+  commands_.close();
+  worker_.stop();
+}
+
+void CaptureService::run(Result<Command> command, Answer answer) {
+  commands_.submit(std::move(command), std::move(answer));
+}
 
 void CaptureService::setEventsDroppedSource(std::function<std::uint64_t()> f) {
   std::lock_guard<std::mutex> g(mutex_);
@@ -193,20 +175,16 @@ Result<json> CaptureService::rigInfo() const {
 }
 
 Result<json> CaptureService::rigStatus() const {
-  std::lock_guard<std::mutex> g(mutex_);
-  return statusLocked();
-}
-
-json CaptureService::statusLocked() const {
-  json session = nullptr;
-  if (auto s = store_.current())
-    session = {{"session_id", s->session_id}, {"subject", s->subject}, {"path", s->path.string()},
-               {"takes", s->takes}};
-  json take = nullptr;
-  if (current_)
-    take = {{"take_id", current_->take_id}, {"expression", current_->expression},
-            {"shot", current_->stored}, {"shots", current_->shots}};
-  json counters = counters_;
+  json status;
+  std::shared_ptr<TakeRun> run;
+  {
+    std::lock_guard<std::mutex> g(status_mutex_);
+    status = status_;
+    run = status_run_;
+  }
+  if (run) status["take"]["shot"] = run->stored.load();
+  json counters = json::object();
+  for (const auto& [name, value] : counters_) counters[name] = value.load();
   const auto seq = sequencer_.counters();
   counters["frames_dropped"] = seq.frames_dropped;
   counters["frames_unexpected"] = seq.frames_unexpected;
@@ -215,70 +193,107 @@ json CaptureService::statusLocked() const {
   counters["events_dropped"] = events_dropped_ ? events_dropped_() : 0;
   counters["frames_queued"] = writer_.queued();
   counters["frame_write_errors"] = writer_.writeErrors();
+  counters["requests_refused"] = commands_.refused();
   if (recon_) {
     const json recon = recon_->counters();  // a range-for would not keep a temporary alive
     for (const auto& [k, v] : recon.items()) counters[k] = v;
   }
-  json queue = {{"items", queue_.size()}, {"running", queue_running_}};
-  if (holding_) queue["holding"] = holding_->toJson();
-  json status = {{"state", toString(state_)}, {"session", session}, {"take", take},
-                 {"queue", queue}, {"counters", counters}};
-  if (lock_key_) status["lock"] = {{"owner", lock_owner_}};
+  status["counters"] = std::move(counters);
   // Derived from everything above, so it changes exactly when they do.
   status["status_uid"] = std::to_string(std::hash<std::string>{}(status.dump()));
   return status;
 }
 
-Result<json> CaptureService::devicesList() const {
-  json list = json::array();
-  for (drivers::Device* d : rig_.all()) {
-    json j = d->describe();
-    if (d->kind() == drivers::DeviceKind::Camera) {
-      auto* cam = static_cast<drivers::Camera*>(d);
-      const auto m = cam->model();
-      j["info"]["width"] = m.calibration.width;
-      j["info"]["height"] = m.calibration.height;
-      j["info"]["pixel_format"] = m.pixel_format;
-      j["info"]["bit_depth"] = m.bit_depth;
-      j["info"]["exposure_ms"] = nsToMs(m.exposure_ns);
-      j["info"]["readout_ms"] = nsToMs(m.readout_ns);
-      if (const auto& pool = cam->pool()) {
-        j["counters"]["buffers_in_use"] = pool->inUse();
-        j["counters"]["buffers_peak"] = pool->peakInUse();
-        j["counters"]["buffers_exhausted"] = pool->exhausted();
-        j["info"]["buffer_pool_frames"] = pool->capacity();
-      }
-    }
-    list.push_back(std::move(j));
-  }
-  return json{{"devices", list}};
+void CaptureService::refreshStatusLocked() {
+  json session = nullptr;
+  if (session_)
+    session = {{"session_id", session_->session_id}, {"subject", session_->subject},
+               {"path", session_->path.string()}, {"takes", session_->takes}};
+  json take = nullptr;
+  if (current_)
+    take = {{"take_id", current_->take_id}, {"expression", current_->expression},
+            {"shot", current_->stored.load()}, {"shots", current_->shots}};
+  const json flow = flow_.snapshot();
+  json status = {{"state", flow.at("state")}, {"session", session}, {"take", take}, {"queue", flow.at("queue")}};
+  if (auto owner = lock_.owner()) status["lock"] = {{"owner", *owner}};
+  std::lock_guard<std::mutex> g(status_mutex_);
+  status_ = std::move(status);
+  status_run_ = current_;
 }
 
-Result<json> CaptureService::devicesSet(const json& params) {
+void CaptureService::refreshStatus() {
+  std::lock_guard<std::mutex> g(mutex_);
+  refreshStatusLocked();
+}
+
+void CaptureService::refreshSession() {
+  std::optional<storage::SessionInfo> s = store_.current();  // the store's lock, not ours
+  std::lock_guard<std::mutex> g(mutex_);
+  session_ = std::move(s);
+}
+
+Result<Command> CaptureService::devicesList(const json&) {
+  // describe() waits for a device call in progress: not on the I/O thread.
+  return Command([this]() -> Result<json> {
+    json list = json::array();
+    for (drivers::Device* d : rig_.all()) {
+      json j = d->describe();
+      if (d->kind() == drivers::DeviceKind::Camera) {
+        auto* cam = static_cast<drivers::Camera*>(d);
+        const auto m = cam->model();
+        j["info"]["width"] = m.calibration.width;
+        j["info"]["height"] = m.calibration.height;
+        j["info"]["pixel_format"] = m.pixel_format;
+        j["info"]["bit_depth"] = m.bit_depth;
+        j["info"]["exposure_ms"] = nsToMs(m.exposure_ns);
+        j["info"]["readout_ms"] = nsToMs(m.readout_ns);
+        if (const auto& pool = cam->pool()) {
+          j["counters"]["buffers_in_use"] = pool->inUse();
+          j["counters"]["buffers_peak"] = pool->peakInUse();
+          j["counters"]["buffers_exhausted"] = pool->exhausted();
+          j["info"]["buffer_pool_frames"] = pool->capacity();
+        }
+      }
+      list.push_back(std::move(j));
+    }
+    return json{{"devices", list}};
+  });
+}
+
+Result<Command> CaptureService::devicesSet(const json& params) {
   auto id = needString(params, "id");
   if (!id) return std::move(id).error();
   drivers::Device* d = rig_.find(id.value());
   if (!d) return makeError(ErrorCode::NotFound, "no_such_device", "no device \"" + id.value() + "\" on this rig");
-  {
+  // The busy check runs on the command thread, where takes start too, so
+  // no take can start between the check and the device call.
+  auto busy = [this]() -> std::optional<Error> {
     std::lock_guard<std::mutex> g(mutex_);
     if (current_ || sequencer_.busy())
       return notAllowed("busy", "a take is running: manual control waits until it ends");
-  }
+    return std::nullopt;
+  };
   if (d->kind() == drivers::DeviceKind::Light) {
     auto p = needString(params, "pattern");
     if (!p) return std::move(p).error();
     auto pattern = parsePattern(p.value(), static_cast<int>(rig_.leds().size()));
     if (!pattern) return std::move(pattern).error();
-    if (auto st = rig_.light().setPattern(pattern.value()); !st) return std::move(st).error();
-    return json{{"id", d->id()}, {"pattern", pattern->name()}};
+    return Command([this, d, busy, pattern = pattern.value()]() -> Result<json> {
+      if (auto e = busy()) return *e;
+      if (auto st = rig_.light().setPattern(pattern); !st) return std::move(st).error();
+      return json{{"id", d->id()}, {"pattern", pattern.name()}};
+    });
   }
   if (d->kind() == drivers::DeviceKind::Polarizer) {
     auto s = needString(params, "state");
     if (!s) return std::move(s).error();
     auto pol = parsePolarization(s.value());
     if (!pol) return paramError("state", "wrong_type", "\"state\" must be \"cross\" or \"parallel\"");
-    if (auto st = rig_.polarizer().moveTo(*pol); !st) return std::move(st).error();
-    return json{{"id", d->id()}, {"state", toString(*pol)}};
+    return Command([this, d, busy, pol = *pol]() -> Result<json> {
+      if (auto e = busy()) return *e;
+      if (auto st = rig_.polarizer().moveTo(pol); !st) return std::move(st).error();
+      return json{{"id", d->id()}, {"state", toString(pol)}};
+    });
   }
   return paramError("id", "not_settable",
                     "devices.set controls lights (pattern) and the polarizer (state); \"" + d->id() +
@@ -287,7 +302,7 @@ Result<json> CaptureService::devicesSet(const json& params) {
 
 // ------------------------------------------------------------------- sessions
 
-Result<json> CaptureService::sessionOpen(const json& params) {
+Result<Command> CaptureService::sessionOpen(const json& params) {
   auto subject = needName(params, "subject");
   if (!subject) return std::move(subject).error();
   auto op = optString(params, "operator");
@@ -295,54 +310,61 @@ Result<json> CaptureService::sessionOpen(const json& params) {
   auto notes = optString(params, "notes");
   if (!notes) return std::move(notes).error();
   json meta = {{"operator", op.value().value_or("")}, {"notes", notes.value().value_or("")}};
-  std::lock_guard<std::mutex> g(mutex_);
-  auto s = store_.openSession(subject.value(), meta);
-  if (!s) return std::move(s).error();
-  spdlog::info("session {} opened for {}", s->session_id, s->subject);
-  publish_("session.opened", {{"session_id", s->session_id}, {"subject", s->subject}, {"path", s->path.string()}});
-  return json{{"session_id", s->session_id}, {"path", s->path.string()}};
+  return Command([this, subject = subject.value(), meta]() -> Result<json> {
+    auto s = store_.openSession(subject, meta);
+    if (!s) return std::move(s).error();
+    refreshSession();
+    spdlog::info("session {} opened for {}", s->session_id, s->subject);
+    publish_("session.opened", {{"session_id", s->session_id}, {"subject", s->subject}, {"path", s->path.string()}});
+    return json{{"session_id", s->session_id}, {"path", s->path.string()}};
+  });
 }
 
-Result<json> CaptureService::sessionClose(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!store_.current()) return notAllowed("no_session", "no session is open");
-  if (current_ || queue_running_ || holding_ || paused_)
-    return notAllowed("busy", "a take or the queue is still running: stop or abort it first");
-  auto s = store_.closeSession();
-  if (!s) return std::move(s).error();
-  spdlog::info("session {} closed after {} takes", s->session_id, s->takes);
-  publish_("session.closed", {{"session_id", s->session_id}, {"takes", s->takes}});
-  return json{{"session_id", s->session_id}, {"takes", s->takes}};
+Result<Command> CaptureService::sessionClose(const json&) {
+  return Command([this]() -> Result<json> {
+    if (!sessionOpen()) return notAllowed("no_session", "no session is open");
+    if (auto e = flow_.refuseSessionClose()) return *e;
+    auto s = store_.closeSession();
+    refreshSession();
+    if (!s) return std::move(s).error();
+    spdlog::info("session {} closed after {} takes", s->session_id, s->takes);
+    publish_("session.closed", {{"session_id", s->session_id}, {"takes", s->takes}});
+    return json{{"session_id", s->session_id}, {"takes", s->takes}};
+  });
 }
 
-Result<json> CaptureService::sessionGet(const json& params) const {
+Result<Command> CaptureService::sessionGet(const json& params) {
   auto id = optString(params, "session_id");
   if (!id) return std::move(id).error();
-  if (!id.value() && !store_.current()) return notAllowed("no_session", "no session is open; name one with session_id");
-  auto m = store_.sessionManifest(id.value());
-  if (!m) return m;
-  // Every path in a result is absolute (PROTOCOL.md); the file keeps them relative.
-  json manifest = std::move(m).value();
-  const std::string subject = manifest.value("subject", "");
-  const std::string session_id = manifest.value("session_id", "");
-  const fs::path base = store_.root() / subject / session_id;
-  manifest["path"] = base.string();
-  if (manifest.contains("takes") && manifest["takes"].is_array())
-    for (auto& t : manifest["takes"])
-      if (t.contains("path") && t["path"].is_string()) t["path"] = (base / t["path"].get<std::string>()).string();
-  return manifest;
+  return Command([this, id = id.value()]() -> Result<json> {
+    if (!id && !store_.current()) return notAllowed("no_session", "no session is open; name one with session_id");
+    auto m = store_.sessionManifest(id);
+    if (!m) return m;
+    // Every path in a result is absolute (PROTOCOL.md); the file keeps them relative.
+    json manifest = std::move(m).value();
+    const std::string subject = manifest.value("subject", "");
+    const std::string session_id = manifest.value("session_id", "");
+    const fs::path base = store_.root() / subject / session_id;
+    manifest["path"] = base.string();
+    if (manifest.contains("takes") && manifest["takes"].is_array())
+      for (auto& t : manifest["takes"])
+        if (t.contains("path") && t["path"].is_string()) t["path"] = (base / t["path"].get<std::string>()).string();
+    return manifest;
+  });
 }
 
-Result<json> CaptureService::sessionList(const json& params) const {
+Result<Command> CaptureService::sessionList(const json& params) {
   auto subject = optString(params, "subject");
   if (!subject) return std::move(subject).error();
   if (subject.value() && !isValidName(*subject.value()))
     return paramError("subject", "invalid_name", "\"subject\" is not a valid name");
-  json list = json::array();
-  for (const auto& s : store_.listSessions(subject.value()))
-    list.push_back({{"session_id", s.session_id}, {"subject", s.subject}, {"path", s.path.string()},
-                    {"takes", s.takes}, {"closed", s.closed}});
-  return json{{"sessions", list}};
+  return Command([this, subject = subject.value()]() -> Result<json> {
+    json list = json::array();
+    for (const auto& s : store_.listSessions(subject))
+      list.push_back({{"session_id", s.session_id}, {"subject", s.subject}, {"path", s.path.string()},
+                      {"takes", s.takes}, {"closed", s.closed}});
+    return json{{"sessions", list}};
+  });
 }
 
 // -------------------------------------------------------------------- capture
@@ -373,7 +395,7 @@ Status CaptureService::recoverDevices() {
   return {};
 }
 
-Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
+Result<json> CaptureService::startTake(const QueueItem& item) {
   const std::string& expression = item.expression;
   json pp = {{"protocol", item.protocol}};
   auto protocol = protocolFor(pp, "protocol");
@@ -405,6 +427,7 @@ Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
   header.extra = {{"provenance", {{"daemon", "polarigd " POLARIG_VERSION}, {"rig", config_.name},
                                   {"config", config_.source}, {"sim", rig_.allSimulated()}}}};
   auto recorder = store_.beginTake(header);
+  refreshSession();  // its take count
   if (!recorder) return std::move(recorder).error();
 
   auto run = std::make_shared<TakeRun>();
@@ -417,46 +440,48 @@ Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
   run->recorder = std::move(recorder).value();
   run->observer = std::make_unique<Observer>(*this, run);
 
+  // current_ is set before the sequencer starts: a take that ends at once
+  // (its preparation failing) ends through takeEnded, which clears it.
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    current_ = run;
+  }
+  flow_.takeStarting(run->take_id, item);
   sequencer::TakeRequest req{run->take_id, protocol.value(), false};
   if (auto st = sequencer_.startTake(req, run->observer.get()); !st) {
     const json error = {{"reason", st.error().reason}, {"message", st.error().message}};
     (void)run->recorder->finish("failed", {{"error", error}});
     (void)store_.takeEnded(run->take_id, "failed");
+    refreshSession();
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      if (current_ == run) current_.reset();
+    }
+    flow_.takeNotStarted(run->take_id);
     publish_("take.failed", {{"take_id", run->take_id}, {"status", "failed"}, {"path", run->path.string()},
                              {"shots", 0}, {"error", error}});
     return std::move(st).error();
   }
-  current_ = run;
-  setStateLocked(RigState::Capturing);
   spdlog::info("[{}] take accepted ({}, {} shots) in {}", run->take_id, run->protocol, run->shots, run->path.string());
   return json{{"take_id", run->take_id}, {"path", run->path.string()}, {"shots", run->shots},
               {"planned_duration_ms", nsToMs(plan.duration_ns)}};
 }
 
-Result<json> CaptureService::captureStart(const json& params) {
+Result<Command> CaptureService::captureStart(const json& params) {
   auto expression = needName(params, "expression");
   if (!expression) return std::move(expression).error();
   auto protocol = protocolFor(params, "protocol");
   if (!protocol) return std::move(protocol).error();
-  std::lock_guard<std::mutex> g(mutex_);
-  if (shutting_down_) return notAllowed("busy", "the daemon is stopping");
-  if (!store_.current()) return notAllowed("no_session", "open a session first (session.open)");
-  if (current_ || sequencer_.busy() || queue_running_ || holding_)
-    return notAllowed("busy", "a take or the queue is running: add takes to the queue instead");
-  if (paused_) return notAllowed("busy", "capture is paused: resume or abort first");
-  return beginTakeLocked(QueueItem{"", expression.value(), protocol->name, false, ""});
+  return Command([this, item = QueueItem{"", expression.value(), protocol->name, false, ""}]() -> Result<json> {
+    if (auto e = flow_.refuseStart(sequencer_.busy())) return *e;
+    return startTake(item);
+  });
 }
 
 void CaptureService::recordQc(const std::string& take_id, const std::filesystem::path& take_dir, const json& qc) {
   if (auto st = store_.setTakeQc(take_dir, qc); !st)
     spdlog::error("[{}] qc not recorded in take.json: {}", take_id, st.error().message);
-  std::lock_guard<std::mutex> g(mutex_);
-  if (auto it = ended_.find(take_id); it != ended_.end()) it->second["qc"] = qc;
-}
-
-json CaptureService::takeResultLocked(const std::string& take_id) const {
-  auto it = ended_.find(take_id);
-  return it == ended_.end() ? json() : it->second;
+  results_.setQc(take_id, qc);
 }
 
 void CaptureService::captureWait(const json& params, Answer answer) {
@@ -464,136 +489,74 @@ void CaptureService::captureWait(const json& params, Answer answer) {
   if (!id) return answer(std::move(id).error());
   auto timeout = optNumber(params, "timeout_s");
   if (!timeout) return answer(std::move(timeout).error());
-  if (timeout.value() && *timeout.value() < 0)
-    return answer(paramError("timeout_s", "wrong_type", "\"timeout_s\" must not be negative"));
+  // Bounded so that the deadline in nanoseconds cannot overflow.
+  if (timeout.value() && !(*timeout.value() >= 0 && *timeout.value() <= kMaxWaitSeconds))
+    return answer(paramError("timeout_s", "wrong_type", "\"timeout_s\" must be from 0 to 1e9 seconds"));
+  const double t = timeout.value().value_or(3600.0);
+  // Looking a take up may read its manifest: on the command thread.
+  auto shared = std::make_shared<Answer>(std::move(answer));
+  run(Command([this, take_id = id.value(), t, shared]() -> Result<json> {
+        Answer a = std::move(*shared);
+        *shared = nullptr;
+        waitForTake(take_id, t, std::move(a));
+        return json();  // answered by waitForTake
+      }),
+      [shared](Result<json> r) {
+        // Called once waitForTake has taken the answer (then *shared is
+        // empty), or with the refusal when the command could not queue.
+        if (*shared) (*shared)(std::move(r));
+      });
+}
+
+void CaptureService::waitForTake(const std::string& take_id, double timeout_s, Answer answer) {
   std::unique_lock<std::mutex> lock(mutex_);
-  if (json r = takeResultLocked(id.value()); !r.is_null()) {
+  if (json r = results_.find(take_id); !r.is_null()) {
     lock.unlock();
     return answer(r);
   }
-  const bool running = current_ && current_->take_id == id.value();
+  const bool running = current_ && current_->take_id == take_id;
   if (!running) {
+    lock.unlock();
     // A take of an earlier daemon run: answer from its manifest on disk.
-    auto path = store_.takePath(id.value());
-    if (!path) return answer(makeError(ErrorCode::NotFound, "no_such_take", "no take \"" + id.value() + "\""));
+    auto path = store_.takePath(take_id);
+    if (!path) return answer(makeError(ErrorCode::NotFound, "no_such_take", "no take \"" + take_id + "\""));
     auto text = readFile(path.value() / "take.json");
     if (!text) return answer(std::move(text).error());
     const json m = json::parse(text.value(), nullptr, false);
-    if (m.is_discarded()) return answer(makeError(ErrorCode::Storage, "io_error", "take.json of " + id.value() + " is unreadable"));
+    if (m.is_discarded()) return answer(makeError(ErrorCode::Storage, "io_error", "take.json of " + take_id + " is unreadable"));
     const std::string status = m.value("status", "");
     if (status == "capturing")
-      return answer(notAllowed("timeout", "take " + id.value() + " is still being written"));
-    json r = {{"take_id", id.value()}, {"status", status}, {"path", path.value().string()},
+      return answer(notAllowed("timeout", "take " + take_id + " is still being written"));
+    json r = {{"take_id", take_id}, {"status", status}, {"path", path.value().string()},
               {"shots", m.value("shots", json::array()).size()}, {"qc", m.value("qc", json(nullptr))}};
     if (m.contains("error")) r["error"] = m.at("error");
     return answer(r);
   }
-  const double t = timeout.value().value_or(3600.0);
-  std::uint64_t key = next_waiter_++;
-  waiters_.emplace(id.value(), std::make_pair(key, std::move(answer)));
-  const std::string take_id = id.value();
-  worker_.postAt(SteadyClock::instance().now() + static_cast<TimeNs>(t * 1e9), [this, take_id, key] {
-    Answer a;
-    {
-      std::lock_guard<std::mutex> g(mutex_);
-      auto [b, e] = waiters_.equal_range(take_id);
-      for (auto it = b; it != e; ++it)
-        if (it->second.first == key) {
-          a = std::move(it->second.second);
-          waiters_.erase(it);
-          break;
-        }
-    }
-    if (a) a(notAllowed("timeout", "take " + take_id + " has not ended yet"));
+  const std::uint64_t key = results_.wait(take_id, std::move(answer));
+  worker_.postAt(SteadyClock::instance().now() + static_cast<TimeNs>(timeout_s * 1e9), [this, take_id, key] {
+    if (Answer a = results_.timedOut(take_id, key)) a(notAllowed("timeout", "take " + take_id + " has not ended yet"));
   });
 }
 
-Result<json> CaptureService::capturePause(const json& params) {
+Result<Command> CaptureService::capturePause(const json& params) {
   auto mode = optString(params, "mode");
   if (!mode) return std::move(mode).error();
   const std::string m = mode.value().value_or("deferred");
   if (m != "deferred" && m != "immediate")
     return paramError("mode", "wrong_type", "\"mode\" must be \"deferred\" or \"immediate\"");
-  std::lock_guard<std::mutex> g(mutex_);
-  if (paused_) return json{{"state", "paused"}, {"mode", m}};
-  if (!current_ && !queue_running_ && !holding_)
-    return notAllowed("not_running", "nothing is capturing: there is nothing to pause");
-  if (m == "immediate" && current_) {
-    // Stop after the current shot; the expression is captured again from its
-    // first shot on resume (a face does not hold still across a pause).
-    retake_ = current_->item;
-    retake_->hold = false;  // the operator resumes explicitly: no second prompt
-    retake_for_ = current_->take_id;
-    paused_ = true;
-    sequencer_.requestStop(sequencer::StopRequest::AfterShot);
-  } else if (current_) {
-    pause_after_take_ = true;
-  } else {
-    paused_ = true;
-    if (holding_) queue_.push_front(*holding_);  // held again after resume
-    holding_.reset();
-    setStateLocked(RigState::Paused);
-  }
-  spdlog::info("capture pause requested ({})", m);
-  return json{{"mode", m}, {"state", toString(state_)}};
+  return Command([this, m]() -> Result<json> { return flow_.pause(m); });
 }
 
-Result<json> CaptureService::captureResume(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (pause_after_take_ && current_) {
-    pause_after_take_ = false;  // the pause had not taken effect yet
-    return json{{"state", toString(state_)}};
-  }
-  if (!paused_) return notAllowed("not_paused", "capture is not paused");
-  if (current_) {
-    // The interrupted take is still being saved; resume as soon as it is.
-    resume_when_ended_ = true;
-    return json{{"state", toString(state_)}, {"resuming", true}};
-  }
-  return resumeLocked();
+Result<Command> CaptureService::captureResume(const json&) {
+  return Command([this]() -> Result<json> { return flow_.resume(); });
 }
 
-Result<json> CaptureService::resumeLocked() {
-  paused_ = false;
-  if (retake_) {
-    QueueItem item = *retake_;
-    retake_.reset();
-    if (!store_.current()) {
-      setStateLocked(derivedIdleStateLocked());
-      return notAllowed("no_session", "the session was closed while paused");
-    }
-    auto r = beginTakeLocked(item);
-    if (!r) {
-      retake_ = item;
-      paused_ = true;
-      return r;
-    }
-    return json{{"state", toString(state_)}, {"retake", r.value()}};
-  }
-  setStateLocked(derivedIdleStateLocked());
-  advanceLocked();
-  return json{{"state", toString(state_)}};
+Result<Command> CaptureService::captureAbort(const json&) {
+  return Command([this]() -> Result<json> { return flow_.abort(); });
 }
 
-Result<json> CaptureService::captureAbort(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  const bool anything = current_ || queue_running_ || holding_ || paused_;
-  if (!anything) return notAllowed("not_running", "nothing is capturing: there is nothing to abort");
-  queue_running_ = false;
-  holding_.reset();
-  retake_.reset();
-  paused_ = false;
-  pause_after_take_ = false;
-  resume_when_ended_ = false;
-  if (current_) {
-    sequencer_.requestStop(sequencer::StopRequest::Abort);  // it darkens once the exposure is over
-  } else {
-    setStateLocked(derivedIdleStateLocked());
-    (void)rig_.light().safe();
-  }
-  publishQueueChangedLocked("aborted");
-  spdlog::warn("capture aborted by request");
-  return json{{"aborted", current_ ? json(current_->take_id) : json(nullptr)}};
+void CaptureService::darken() {
+  if (auto st = rig_.light().safe(); !st) spdlog::warn("light not darkened: {}", st.error().message);
 }
 
 // ---------------------------------------------------------------- take ended
@@ -605,7 +568,7 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
   // still set), so draining the writer waits for this take's frames only.
   writer_.drain();
   {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<std::mutex> g(run->error_mutex);
     if (run->storage_error && st == sequencer::TakeStatus::Complete) {
       // A shot that is not on disk is a shot lost: the take did not complete.
       st = sequencer::TakeStatus::Failed;
@@ -660,111 +623,46 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
                           : st == sequencer::TakeStatus::Failed  ? "takes_failed"
                           : st == sequencer::TakeStatus::Aborted ? "takes_aborted"
                                                                  : "takes_interrupted";
-    counters_[counter] += 1;
-    ended_[run->take_id] = result;
-    ended_order_.push_back(run->take_id);
-    while (ended_order_.size() > kEndedKept) {  // older takes answer from disk
-      ended_.erase(ended_order_.front());
-      ended_order_.pop_front();
-    }
-    auto [b, e] = waiters_.equal_range(run->take_id);
-    for (auto it = b; it != e; ++it) answers.push_back(std::move(it->second.second));
-    waiters_.erase(b, e);
+    counters_.at(counter) += 1;
+    answers = results_.ended(run->take_id, result);  // with current_ reset below: one step
     if (current_ == run) current_.reset();
-    // An immediate pause retakes the expression only if the take really was
-    // interrupted; one that completed (or failed) anyway needs no retake.
-    if (retake_ && retake_for_ == run->take_id && st != sequencer::TakeStatus::Interrupted) {
-      retake_.reset();
-      retake_for_.clear();
-    }
-    // What the queue does after this take. A completed item was consumed
-    // when its take started; a failed one goes back to the front, whole, so
-    // queue.start retries it.
-    const bool from_queue = !run->item.item_id.empty();
-    if (from_queue && st == sequencer::TakeStatus::Failed) {
-      queue_.push_front(run->item);
-      queue_running_ = false;
-      publishQueueChangedLocked("take_failed");
-    }
-    if (st == sequencer::TakeStatus::Aborted) queue_running_ = false;
-    if (stop_queue_after_take_) {
-      queue_running_ = false;
-      stop_queue_after_take_ = false;
-      publishQueueChangedLocked("stopped");
-    }
-    if (pause_after_take_) {
-      pause_after_take_ = false;
-      paused_ = true;
-    }
-    if (shutting_down_) paused_ = false;
-    setStateLocked(paused_ ? RigState::Paused : derivedIdleStateLocked());
   }
+  // The queue item, a pending pause or queue stop (the flow publishes its
+  // state change, refreshing rig.status, before the take's event below).
+  flow_.takeEnded(run->take_id, st);
   const std::string type = "take." + std::string(st == sequencer::TakeStatus::Complete ? "completed" : status);
   publish_(type, result);
   for (auto& a : answers) a(result);
   if (recon_ && st == sequencer::TakeStatus::Complete) recon_->submit(run->take_id, run->path);
-  std::lock_guard<std::mutex> g(mutex_);
-  if (resume_when_ended_ && paused_ && !shutting_down_) {
-    resume_when_ended_ = false;
-    if (auto r = resumeLocked(); !r)
-      spdlog::error("resume after the interrupted take failed: {}", r.error().message);
-  }
-  advanceLocked();
+  // What runs next starts a take (devices, disk): on the command thread,
+  // after any request already waiting there.
+  commands_.post([this] {
+    flow_.afterTake();
+    flow_.refreshSnapshot();
+    refreshStatus();
+  });
 }
 
-RigState CaptureService::derivedIdleStateLocked() const {
+bool CaptureService::devicesOk() const {
   for (drivers::Device* d : rig_.all())
     if (d->state() == drivers::DeviceState::Fault || d->state() == drivers::DeviceState::Disconnected)
-      return RigState::Fault;
-  return RigState::Idle;
+      return false;
+  return true;
 }
 
-void CaptureService::setStateLocked(RigState s) {
-  if (s == state_) return;
-  const RigState old = state_;
-  state_ = s;
-  publish_("state.changed", {{"state", toString(s)}, {"previous", toString(old)}});
+bool CaptureService::sessionOpen() const {
+  std::lock_guard<std::mutex> g(mutex_);
+  return session_.has_value();
 }
 
-void CaptureService::advanceLocked() {
-  if (shutting_down_ || !queue_running_ || current_ || paused_ || holding_) return;
-  if (queue_.empty()) {
-    queue_running_ = false;
-    publishQueueChangedLocked("finished");
-    setStateLocked(derivedIdleStateLocked());
-    return;
-  }
-  if (!store_.current()) {
-    queue_running_ = false;
-    publishQueueChangedLocked("no_session");
-    return;
-  }
-  QueueItem item = queue_.front();
-  queue_.pop_front();
-  if (item.hold) {
-    holding_ = item;
-    setStateLocked(RigState::Holding);
-    publish_("queue.holding", {{"item_id", item.item_id}, {"expression", item.expression},
-                               {"prompt", item.prompt}, {"protocol", item.protocol}});
-    publishQueueChangedLocked("holding");
-    return;
-  }
-  auto r = beginTakeLocked(item);
-  if (!r) {
-    queue_.push_front(item);
-    queue_running_ = false;
-    spdlog::error("queue stopped: item {} ({}) could not start: {}", item.item_id, item.expression, r.error().message);
-    publish_("queue.changed", {{"reason", "start_failed"}, {"item_id", item.item_id},
-                               {"error", {{"reason", r.error().reason}, {"message", r.error().message}, {"device", r.error().device}}}});
-    setStateLocked(derivedIdleStateLocked());
-    return;
-  }
-  publishQueueChangedLocked("started_item");
+void CaptureService::publish(const std::string& type, json fields) {
+  refreshStatus();  // before the event: a client told of the change sees it in rig.status
+  publish_(type, std::move(fields));
 }
 
 // ---------------------------------------------------------------------- queue
 
-Result<CaptureService::QueueItem> CaptureService::parseItem(const json& item, const std::string& field) const {
+Result<QueueItem> CaptureService::parseItem(const json& item, const std::string& field) const {
   if (!item.is_object()) return paramError(field, "wrong_type", "\"" + field + "\" must be an object");
   QueueItem q;
   auto e = needName(item, "expression");
@@ -798,7 +696,7 @@ Result<CaptureService::QueueItem> CaptureService::parseItem(const json& item, co
   return q;
 }
 
-Result<json> CaptureService::queueAdd(const json& params) {
+Result<Command> CaptureService::queueAdd(const json& params) {
   if (!params.contains("items")) return missing("items");
   const json& items = params.at("items");
   if (!items.is_array() || items.empty()) return wrongType("items", "a non-empty list of items");
@@ -808,109 +706,45 @@ Result<json> CaptureService::queueAdd(const json& params) {
     if (!q) return std::move(q).error();  // one bad item adds none
     parsed.push_back(q.value());
   }
-  std::lock_guard<std::mutex> g(mutex_);
-  std::size_t pos = queue_.size();
+  // nullopt: the back (the index is clamped to the queue's length when it runs).
+  std::optional<std::size_t> position;
   if (params.contains("position") && !params.at("position").is_null()) {
     const json& p = params.at("position");
-    if (p.is_string() && p.get<std::string>() == "back") pos = queue_.size();
-    else if (p.is_string() && p.get<std::string>() == "front") pos = 0;
+    if (p.is_string() && p.get<std::string>() == "back") position.reset();
+    else if (p.is_string() && p.get<std::string>() == "front") position = 0;
     else if (p.is_number_integer() && p.get<long long>() >= 0)
-      pos = std::min<std::size_t>(static_cast<std::size_t>(p.get<long long>()), queue_.size());
+      position = static_cast<std::size_t>(p.get<long long>());
     else return wrongType("position", "\"back\", \"front\" or an index >= 0");
   }
-  json out = json::array();
-  for (auto& q : parsed) {
-    q.item_id = "q" + std::to_string(next_item_++);
-    out.push_back(q.toJson());
-  }
-  queue_.insert(queue_.begin() + static_cast<std::ptrdiff_t>(pos), parsed.begin(), parsed.end());
-  publishQueueChangedLocked("added");
-  advanceLocked();
-  return json{{"items", out}};
+  return Command([this, parsed = std::move(parsed), position]() mutable -> Result<json> {
+    return flow_.queueAdd(std::move(parsed), position);
+  });
 }
 
-Result<json> CaptureService::queueList(const json&) const {
-  std::lock_guard<std::mutex> g(mutex_);
-  json items = json::array();
-  for (const auto& q : queue_) items.push_back(q.toJson());
-  json current = nullptr;
-  if (holding_) current = holding_->toJson(), current["state"] = "holding";
-  else if (current_ && !current_->item.item_id.empty())
-    current = {{"item_id", current_->item.item_id}, {"expression", current_->expression},
-               {"take_id", current_->take_id}, {"state", "capturing"}};
-  return json{{"items", items}, {"running", queue_running_}, {"current", current}};
+Result<Command> CaptureService::queueList(const json&) {
+  return Command([this]() -> Result<json> { return flow_.queueList(); });
 }
 
-Result<json> CaptureService::queueRemove(const json& params) {
+Result<Command> CaptureService::queueRemove(const json& params) {
   auto id = needString(params, "item_id");
   if (!id) return std::move(id).error();
-  std::lock_guard<std::mutex> g(mutex_);
-  for (auto it = queue_.begin(); it != queue_.end(); ++it)
-    if (it->item_id == id.value()) {
-      queue_.erase(it);
-      publishQueueChangedLocked("removed");
-      return json{{"removed", id.value()}};
-    }
-  return makeError(ErrorCode::NotFound, "no_such_item", "no queued item \"" + id.value() + "\"");
+  return Command([this, id = id.value()]() -> Result<json> { return flow_.queueRemove(id); });
 }
 
-Result<json> CaptureService::queueClear(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  const std::size_t n = queue_.size();
-  queue_.clear();
-  publishQueueChangedLocked("cleared");
-  return json{{"removed", n}};
+Result<Command> CaptureService::queueClear(const json&) {
+  return Command([this]() -> Result<json> { return flow_.queueClear(); });
 }
 
-Result<json> CaptureService::queueStart(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!store_.current()) return notAllowed("no_session", "open a session first (session.open)");
-  if (queue_running_) return notAllowed("busy", "the queue is already running");
-  if (current_) return notAllowed("busy", "a take is running; start the queue when it ends");
-  if (paused_) return notAllowed("busy", "capture is paused: resume first");
-  if (queue_.empty()) return notAllowed("queue_empty", "the queue is empty: add items first (queue.add)");
-  queue_running_ = true;
-  publishQueueChangedLocked("started");
-  advanceLocked();
-  return json{{"running", queue_running_}, {"state", toString(state_)}};
+Result<Command> CaptureService::queueStart(const json&) {
+  return Command([this]() -> Result<json> { return flow_.queueStart(); });
 }
 
-Result<json> CaptureService::queueContinue(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!holding_) return notAllowed("not_holding", "the queue is not holding for a prompt");
-  QueueItem item = *holding_;
-  holding_.reset();
-  auto r = beginTakeLocked(item);
-  if (!r) {
-    holding_ = item;
-    return r;
-  }
-  publishQueueChangedLocked("continued");
-  return json{{"take_id", r.value()["take_id"]}, {"item_id", item.item_id}};
+Result<Command> CaptureService::queueContinue(const json&) {
+  return Command([this]() -> Result<json> { return flow_.queueContinue(); });
 }
 
-Result<json> CaptureService::queueStop(const json&) {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!queue_running_) return notAllowed("not_running", "the queue is not running");
-  if (holding_) {
-    queue_.push_front(*holding_);
-    holding_.reset();
-    queue_running_ = false;
-    setStateLocked(derivedIdleStateLocked());
-    publishQueueChangedLocked("stopped");
-  } else if (current_) {
-    stop_queue_after_take_ = true;
-  } else {
-    queue_running_ = false;
-    publishQueueChangedLocked("stopped");
-  }
-  return json{{"running", queue_running_}, {"stopping", stop_queue_after_take_}};
-}
-
-void CaptureService::publishQueueChangedLocked(const std::string& why) {
-  json items = json::array();
-  for (const auto& q : queue_) items.push_back(q.item_id);
-  publish_("queue.changed", {{"reason", why}, {"items", items}, {"running", queue_running_}});
+Result<Command> CaptureService::queueStop(const json&) {
+  return Command([this]() -> Result<json> { return flow_.queueStop(); });
 }
 
 // ----------------------------------------------------------------------- lock
@@ -918,44 +752,31 @@ void CaptureService::publishQueueChangedLocked(const std::string& why) {
 Result<json> CaptureService::lockAcquire(const json& params) {
   auto owner = needString(params, "owner");
   if (!owner) return std::move(owner).error();
-  std::lock_guard<std::mutex> g(mutex_);
-  if (lock_key_) {
-    Error e = makeError(ErrorCode::Locked, "locked", "the rig is locked by \"" + lock_owner_ + "\"");
-    return e;
-  }
-  lock_key_ = randomHex(16);
-  lock_owner_ = owner.value();
-  spdlog::info("lock acquired by {}", lock_owner_);
-  publish_("lock.changed", {{"locked", true}, {"owner", lock_owner_}});
-  return json{{"lock_key", *lock_key_}, {"owner", lock_owner_}};
+  auto r = lock_.acquire(owner.value());
+  if (!r) return r;
+  refreshStatus();
+  spdlog::info("lock acquired by {}", owner.value());
+  publish_("lock.changed", {{"locked", true}, {"owner", owner.value()}});
+  return r;
 }
 
 Result<json> CaptureService::lockRelease(const json& params) {
   auto key = needString(params, "lock_key");
   if (!key) return std::move(key).error();
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!lock_key_) return notAllowed("not_locked", "the rig is not locked");
-  if (key.value() != *lock_key_) return makeError(ErrorCode::Locked, "locked", "that lock_key does not hold the lock");
-  spdlog::info("lock released by {}", lock_owner_);
-  lock_key_.reset();
-  lock_owner_.clear();
+  const std::optional<std::string> owner = lock_.owner();
+  auto r = lock_.release(key.value());
+  if (!r) return r;
+  refreshStatus();
+  spdlog::info("lock released by {}", owner.value_or("?"));
   publish_("lock.changed", {{"locked", false}});
-  return json{{"released", true}};
+  return r;
 }
 
-std::optional<Error> CaptureService::checkLock(const json& params) const {
-  std::lock_guard<std::mutex> g(mutex_);
-  if (!lock_key_) return std::nullopt;
-  if (params.is_object() && params.contains("lock_key") && params.at("lock_key").is_string() &&
-      params.at("lock_key").get<std::string>() == *lock_key_)
-    return std::nullopt;
-  return makeError(ErrorCode::Locked, "locked",
-                   "the rig is locked by \"" + lock_owner_ + "\": pass its lock_key to change anything");
-}
+std::optional<Error> CaptureService::checkLock(const json& params) const { return lock_.check(params); }
 
 // ------------------------------------------------------------------------ sim
 
-Result<json> CaptureService::simFault(const json& params) {
+Result<Command> CaptureService::simFault(const json& params) {
   auto id = needString(params, "device");
   if (!id) return std::move(id).error();
   auto fault = needString(params, "fault");
@@ -969,13 +790,16 @@ Result<json> CaptureService::simFault(const json& params) {
   if (!d) return makeError(ErrorCode::NotFound, "no_such_device", "no device \"" + id.value() + "\" on this rig");
   if (!d->isSimulated())
     return makeError(ErrorCode::NotFound, "no_such_device", "\"" + id.value() + "\" is not a simulated device");
-  if (auto st = d->injectFault(fault.value(), static_cast<int>(c)); !st) {
-    Error e = std::move(st).error();
-    if (e.code == ErrorCode::InvalidParams) e.field = "fault";
-    return e;
-  }
-  if (fault.value() == "reconnect" || fault.value() == "clear") (void)d->recover();
-  return json{{"device", id.value()}, {"fault", fault.value()}, {"count", static_cast<int>(c)}};
+  // The fault name is checked by the device itself, under its call lock.
+  return Command([d, fault = fault.value(), n = static_cast<int>(c)]() -> Result<json> {
+    if (auto st = d->injectFault(fault, n); !st) {
+      Error e = std::move(st).error();
+      if (e.code == ErrorCode::InvalidParams) e.field = "fault";
+      return e;
+    }
+    if (fault == "reconnect" || fault == "clear") (void)d->recover();
+    return json{{"device", d->id()}, {"fault", fault}, {"count", n}};
+  });
 }
 
 void CaptureService::onDeviceState(const std::string& id, drivers::DeviceState state, const std::string& reason) {
@@ -986,10 +810,7 @@ void CaptureService::onDeviceState(const std::string& id, drivers::DeviceState s
     publish_("device.fault", {{"device", id}, {"state", drivers::toString(state)},
                               {"reason", state == drivers::DeviceState::Disconnected ? "disconnected" : "fault"},
                               {"message", reason}});
-  worker_.post([this] {
-    std::lock_guard<std::mutex> g(mutex_);
-    if (state_ == RigState::Idle || state_ == RigState::Fault) setStateLocked(derivedIdleStateLocked());
-  });
+  worker_.post([this] { flow_.devicesChanged(); });
 }
 
 void CaptureService::devicesProbe(const json& params, Answer answer) {
@@ -1018,11 +839,9 @@ void CaptureService::devicesProbe(const json& params, Answer answer) {
 }
 
 void CaptureService::shutdown(TimeNs deadline) {
-  {
-    std::lock_guard<std::mutex> g(mutex_);
-    shutting_down_ = true;
-    queue_running_ = false;
-  }
+  flow_.shutdown();
+  // Requests already queued run (and see the flow stopping); later ones are refused.
+  commands_.close();
   sequencer_.requestStop(sequencer::StopRequest::Interrupt);
   if (!sequencer_.waitIdle(deadline)) spdlog::error("shutdown: the take did not stop in time");
   // The take's end (manifest, truth) runs on the worker; let it finish.

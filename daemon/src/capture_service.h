@@ -1,11 +1,23 @@
-// The daemon's state machine: sessions, takes, the server-side queue with hold
-// items, pause/resume/abort, the lock and the counters. It joins the sequencer
-// (which captures), storage (which writes) and the event bus (which tells).
-// Every public method is quick and never blocks on devices or disk, so the
-// socket handlers may call it from the I/O thread.
+// The capture daemon's service: sessions, takes, the queue, the lock and the
+// counters, joining the sequencer (which captures), storage (which writes)
+// and the event bus (which tells). It is made of parts with one job each:
+// the command thread (CommandQueue), the rig lock (RigLock), what runs when
+// (CaptureFlow: queue, hold, pause, resume, abort; this class is its
+// FlowHost), the take runner (startTake, Observer, takeEnded) and the
+// capture.wait answers (TakeResults).
+//
+// Threads: requests arrive on the server's I/O thread. A method that touches
+// a device or the disk only checks its parameters there (a -32602 is answered
+// at once) and returns a Command; run() queues it for the command thread
+// (one, bounded, in arrival order), which answers when it has run. rig.info,
+// rig.status (a snapshot), the lock methods and checkLock never wait for
+// devices or the disk and answer on the I/O thread. No lock is held across
+// disk or device I/O, so neither the take's own callbacks (writer threads)
+// nor the I/O thread wait behind one.
 // Thread-safety: thread-safe.
 #pragma once
 
+#include <atomic>
 #include <deque>
 #include <functional>
 #include <map>
@@ -20,7 +32,11 @@
 #include "polarig/drivers/registry.h"
 #include "polarig/sequencer/sequencer.h"
 #include "polarig/storage/session_store.h"
+#include "capture_flow.h"
+#include "command_queue.h"
 #include "reconstruction_worker.h"
+#include "rig_lock.h"
+#include "take_results.h"
 #include "worker.h"
 
 namespace polarig::daemon {
@@ -29,22 +45,25 @@ using nlohmann::json;
 
 // Publishes one event: (type, fields). Provided by the server.
 using Publish = std::function<void(const std::string&, json)>;
-// Answers a deferred call (capture.wait) exactly once.
-using Answer = std::function<void(Result<json>)>;
 
-enum class RigState { Idle, Capturing, Paused, Holding, Fault };
-std::string toString(RigState s);
-
-class CaptureService {
+class CaptureService final : private FlowHost {
  public:
   CaptureService(const config::RigConfig& config, drivers::Rig& rig, sequencer::Sequencer& sequencer,
                  storage::SessionStore& store, storage::FrameWriter& writer, Publish publish);
-  ~CaptureService();
+  ~CaptureService() override;
 
+  // Answers `command` now if it is an error (bad parameters), else queues it
+  // for the command thread, which answers once it has run. Refused with
+  // -32001 busy (counted: requests_refused) while kMaxCommandsWaiting wait.
+  void run(Result<Command> command, Answer answer);
+  static constexpr std::size_t kMaxCommandsWaiting = 256;
+
+  // On the I/O thread: never block.
   Result<json> rigInfo() const;
   Result<json> rigStatus() const;
-  Result<json> devicesList() const;
-  Result<json> devicesSet(const json& params);
+
+  Result<Command> devicesList(const json& params);
+  Result<Command> devicesSet(const json& params);
   // devices.probe (Ext): what hardware answers, against what the rig config
   // expects. Runs the prober on its own thread (discovery takes seconds);
   // calls arriving meanwhile share the probe in progress.
@@ -56,31 +75,35 @@ class CaptureService {
   void setAttachmentSource(AttachmentSource source) { attachment_source_ = std::move(source); }
   void setProber(Prober prober) { prober_ = std::move(prober); }
 
-  Result<json> sessionOpen(const json& params);
-  Result<json> sessionClose(const json& params);
-  Result<json> sessionGet(const json& params) const;
-  Result<json> sessionList(const json& params) const;
+  Result<Command> sessionOpen(const json& params);
+  Result<Command> sessionClose(const json& params);
+  Result<Command> sessionGet(const json& params);
+  Result<Command> sessionList(const json& params);
 
-  Result<json> captureStart(const json& params);
+  Result<Command> captureStart(const json& params);
+  // Checks its parameters at once; looks the take up on the command thread
+  // and answers when the take ends (or its timeout_s passes).
   void captureWait(const json& params, Answer answer);
-  Result<json> capturePause(const json& params);
-  Result<json> captureResume(const json& params);
-  Result<json> captureAbort(const json& params);
+  static constexpr double kMaxWaitSeconds = 1e9;
+  Result<Command> capturePause(const json& params);
+  Result<Command> captureResume(const json& params);
+  Result<Command> captureAbort(const json& params);
 
-  Result<json> queueAdd(const json& params);
-  Result<json> queueList(const json& params) const;
-  Result<json> queueRemove(const json& params);
-  Result<json> queueClear(const json& params);
-  Result<json> queueStart(const json& params);
-  Result<json> queueContinue(const json& params);
-  Result<json> queueStop(const json& params);
+  Result<Command> queueAdd(const json& params);
+  Result<Command> queueList(const json& params);
+  Result<Command> queueRemove(const json& params);
+  Result<Command> queueClear(const json& params);
+  Result<Command> queueStart(const json& params);
+  Result<Command> queueContinue(const json& params);
+  Result<Command> queueStop(const json& params);
 
+  // On the I/O thread (in memory only).
   Result<json> lockAcquire(const json& params);
   Result<json> lockRelease(const json& params);
   // For the server's lock hook: an error if a mutating call may not run.
   std::optional<Error> checkLock(const json& params) const;
 
-  Result<json> simFault(const json& params);
+  Result<Command> simFault(const json& params);
 
   // Where complete takes go to be reconstructed (none: not reconstructed).
   void setReconstruction(ReconstructionWorker* worker) { recon_ = worker; }
@@ -97,34 +120,30 @@ class CaptureService {
   void shutdown(TimeNs deadline);
 
  private:
-  struct QueueItem {
-    std::string item_id;
-    std::string expression;
-    std::string protocol;
-    bool hold = false;
-    std::string prompt;
-    json toJson() const;
-  };
   struct TakeRun;  // one take in flight: its recorder and progress
   class Observer;
-  enum class PauseRequest { None, Deferred };
 
   Result<CaptureProtocol> protocolFor(const json& params, const std::string& field) const;
   Result<QueueItem> parseItem(const json& item, const std::string& field) const;
-  // Starts a take now; the caller holds mutex_ and has checked the state.
-  Result<json> beginTakeLocked(const QueueItem& item);
-  // Leaves the paused state: retakes an interrupted expression, or lets the
-  // queue go on.
-  Result<json> resumeLocked();
+  // FlowHost. startTake runs on the command thread with no lock held (the
+  // flow has checked that nothing runs): device recovery, the take's
+  // directory and manifest, the sequencer.
+  Result<json> startTake(const QueueItem& item) override;
+  void stopTake(sequencer::StopRequest kind) override { sequencer_.requestStop(kind); }
+  void darken() override;
+  bool sessionOpen() const override;
+  bool devicesOk() const override;
+  void publish(const std::string& type, json fields) override;
+
+  void waitForTake(const std::string& take_id, double timeout_s, Answer answer);
   Status recoverDevices();
   void takeEnded(std::shared_ptr<TakeRun> run, const sequencer::TakeOutcome& outcome);
-  // Decides what runs next once a take has ended (queue, pause, hold).
-  void advanceLocked();
-  void setStateLocked(RigState s);
-  RigState derivedIdleStateLocked() const;
-  json statusLocked() const;
-  json takeResultLocked(const std::string& take_id) const;
-  void publishQueueChangedLocked(const std::string& why);
+  // Rebuilds the rig.status snapshot (mutex_ held; never calls the flow's
+  // locked methods, only its snapshot).
+  void refreshStatusLocked();
+  void refreshStatus();
+  // The open session as the store has it now (reads it: not under mutex_).
+  void refreshSession();
 
   const config::RigConfig& config_;
   drivers::Rig& rig_;
@@ -132,35 +151,32 @@ class CaptureService {
   storage::SessionStore& store_;
   storage::FrameWriter& writer_;
   Publish publish_;
-  Worker worker_;
+  Worker worker_;           // take ends, capture.wait time-outs, state re-derivation
+  CommandQueue commands_;   // the command thread: requests that touch devices or the disk
 
+  // The take in progress and the open session; never held across I/O, and
+  // never while calling into flow_ (which calls back into sessionOpen()).
   mutable std::mutex mutex_;
-  RigState state_ = RigState::Idle;
   std::shared_ptr<TakeRun> current_;
-  std::deque<QueueItem> queue_;
-  bool queue_running_ = false;
-  std::optional<QueueItem> holding_;      // the hold item waiting for queue.continue
-  std::optional<QueueItem> retake_;       // interrupted by an immediate pause
-  std::string retake_for_;                // the take whose interruption retake_ redoes
-  bool resume_when_ended_ = false;        // resume asked while the take was still ending
-  bool pause_after_take_ = false;
-  bool paused_ = false;
-  bool stop_queue_after_take_ = false;
-  bool shutting_down_ = false;
-  std::uint64_t next_item_ = 1;
-  std::uint64_t next_waiter_ = 1;
-  static constexpr std::size_t kEndedKept = 1024;  // capture.wait answers kept in memory
-  std::map<std::string, json> ended_;     // take_id -> capture.wait result
-  std::deque<std::string> ended_order_;
-  std::multimap<std::string, std::pair<std::uint64_t, Answer>> waiters_;
-  std::optional<std::string> lock_key_;
-  std::string lock_owner_;
-  std::map<std::string, std::uint64_t> counters_;
+  std::optional<storage::SessionInfo> session_;  // the open session, as last read from the store
+  TakeResults results_{1024};  // capture.wait: ended takes in memory, waiters
+
+  RigLock lock_;  // checked on the I/O thread; its own lock
+
+  // rig.status: the state part, rebuilt on every change; counters and the
+  // take's progress are read live (atomics) when it is asked for.
+  mutable std::mutex status_mutex_;
+  json status_;
+  std::shared_ptr<TakeRun> status_run_;
+
+  // Fixed keys, made in the constructor: updated without mutex_.
+  std::map<std::string, std::atomic<std::uint64_t>> counters_;
   std::function<std::uint64_t()> events_dropped_;
   ReconstructionWorker* recon_ = nullptr;
   Prober prober_;
   AttachmentSource attachment_source_;
   std::vector<Answer> probe_waiters_;  // under mutex_; non-empty while a probe runs
+  CaptureFlow flow_{*this};           // after what its host calls use
   Worker probe_worker_;                // last member: stopped (joined) first
 };
 

@@ -19,16 +19,20 @@ void answer(protocol::Call& call, Result<json> r) {
 }  // namespace
 
 void registerMethods(protocol::Server& server, CaptureService& svc) {
-  using Fn = Result<json> (CaptureService::*)(const json&);
-  auto add = [&](const std::string& name, Fn fn, bool mutating) {
+  // Methods that touch a device or the disk: parameters checked here on the
+  // I/O thread, the work queued for the service's command thread, which answers.
+  using CommandFn = Result<Command> (CaptureService::*)(const json&);
+  auto addCommand = [&](const std::string& name, CommandFn fn, bool mutating) {
     server.addMethod(
-        name, [&svc, fn](protocol::Call& call) { answer(call, (svc.*fn)(withoutLockKey(call.params))); },
+        name,
+        [&svc, fn, mutating](protocol::Call& call) {
+          auto reply = call.reply;
+          svc.run((svc.*fn)(mutating ? withoutLockKey(call.params) : call.params), [reply](Result<json> r) {
+            if (r) reply->result(std::move(r).value());
+            else reply->error(r.error());
+          });
+        },
         mutating);
-  };
-  using ConstFn = Result<json> (CaptureService::*)(const json&) const;
-  auto addRead = [&](const std::string& name, ConstFn fn) {
-    server.addMethod(
-        name, [&svc, fn](protocol::Call& call) { answer(call, (svc.*fn)(call.params)); }, false);
   };
 
   // Methods answered later, from another thread (capture.wait, devices.probe).
@@ -46,38 +50,40 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
         false);
   };
 
+  // Answered on the I/O thread: in memory only, never blocking.
   server.addMethod("rig.info", [&svc](protocol::Call& c) { answer(c, svc.rigInfo()); }, false);
   server.addMethod("rig.status", [&svc](protocol::Call& c) { answer(c, svc.rigStatus()); }, false);
-  server.addMethod("devices.list", [&svc](protocol::Call& c) { answer(c, svc.devicesList()); }, false);
-  add("devices.set", &CaptureService::devicesSet, true);
+  addCommand("devices.list", &CaptureService::devicesList, false);
+  addCommand("devices.set", &CaptureService::devicesSet, true);
 
-  add("session.open", &CaptureService::sessionOpen, true);
-  add("session.close", &CaptureService::sessionClose, true);
-  addRead("session.get", &CaptureService::sessionGet);
-  addRead("session.list", &CaptureService::sessionList);
+  addCommand("session.open", &CaptureService::sessionOpen, true);
+  addCommand("session.close", &CaptureService::sessionClose, true);
+  addCommand("session.get", &CaptureService::sessionGet, false);
+  addCommand("session.list", &CaptureService::sessionList, false);
 
-  add("capture.start", &CaptureService::captureStart, true);
+  addCommand("capture.start", &CaptureService::captureStart, true);
   addDeferred("capture.wait", &CaptureService::captureWait);
   addDeferred("devices.probe", &CaptureService::devicesProbe);
-  add("capture.pause", &CaptureService::capturePause, true);
-  add("capture.resume", &CaptureService::captureResume, true);
-  add("capture.abort", &CaptureService::captureAbort, true);
+  addCommand("capture.pause", &CaptureService::capturePause, true);
+  addCommand("capture.resume", &CaptureService::captureResume, true);
+  addCommand("capture.abort", &CaptureService::captureAbort, true);
 
-  add("queue.add", &CaptureService::queueAdd, true);
-  addRead("queue.list", &CaptureService::queueList);
-  add("queue.remove", &CaptureService::queueRemove, true);
-  add("queue.clear", &CaptureService::queueClear, true);
-  add("queue.start", &CaptureService::queueStart, true);
-  add("queue.continue", &CaptureService::queueContinue, true);
-  add("queue.stop", &CaptureService::queueStop, true);
+  addCommand("queue.add", &CaptureService::queueAdd, true);
+  addCommand("queue.list", &CaptureService::queueList, false);
+  addCommand("queue.remove", &CaptureService::queueRemove, true);
+  addCommand("queue.clear", &CaptureService::queueClear, true);
+  addCommand("queue.start", &CaptureService::queueStart, true);
+  addCommand("queue.continue", &CaptureService::queueContinue, true);
+  addCommand("queue.stop", &CaptureService::queueStop, true);
 
   // The lock methods are not themselves subject to the lock: acquire answers
   // "locked" by itself, release needs the key anyway.
-  add("lock.acquire", &CaptureService::lockAcquire, false);
+  server.addMethod(
+      "lock.acquire", [&svc](protocol::Call& c) { answer(c, svc.lockAcquire(withoutLockKey(c.params))); }, false);
   server.addMethod(  // its lock_key is the one to release, so it is not stripped
       "lock.release", [&svc](protocol::Call& c) { answer(c, svc.lockRelease(c.params)); }, false);
 
-  add("sim.fault", &CaptureService::simFault, true);
+  addCommand("sim.fault", &CaptureService::simFault, true);
 
   server.setLockCheck([&svc](const json& params) { return svc.checkLock(params); });
 }

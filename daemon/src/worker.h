@@ -18,7 +18,8 @@ class Worker {
  public:
   Worker();
   ~Worker();
-  void post(std::function<void()> task) { postAt(0, std::move(task)); }
+  // Returns 0 (and drops the task) once stopped.
+  std::uint64_t post(std::function<void()> task) { return postAt(0, std::move(task)); }
   // Runs `task` at or after `deadline` (SteadyClock time). Returns an id for cancel().
   std::uint64_t postAt(TimeNs deadline, std::function<void()> task);
   void cancel(std::uint64_t id);

@@ -73,6 +73,48 @@ TEST_F(BadInputTest, UnknownMethodAndWrongParams) {
   EXPECT_EQ(r.response().at("error").at("code"), -32602);
 }
 
+TEST_F(BadInputTest, WaitTimeoutOutOfRangeIsAParamError) {
+  Conn c(daemon_->socket());
+  c.ok("session.open", {{"subject", "emily"}});
+  const std::string id = c.ok("capture.start", {{"expression", "neutral"}}).at("take_id");
+  // 9.3e9 s overflowed the deadline in nanoseconds and answered "timeout" at once.
+  for (double bad : {9.3e9, 1e300, -1.0}) {
+    const json e = c.err("capture.wait", {{"take_id", id}, {"timeout_s", bad}});
+    EXPECT_EQ(e.at("code"), -32602) << bad;
+    EXPECT_EQ(e.at("data").at("field"), "timeout_s") << bad;
+  }
+  EXPECT_EQ(c.ok("capture.wait", {{"take_id", id}, {"timeout_s", 1e9}}, 60000).at("status"), "complete");
+}
+
+// Requests that touch the disk or a device run on one command thread in
+// arrival order: pipelined without waiting, each sees the effect of the one
+// before, and a parameter error is answered without waiting for them.
+TEST_F(BadInputTest, PipelinedRequestsTakeEffectInOrder) {
+  RawConn r(daemon_->socket());
+  r.send(R"({"jsonrpc":"2.0","id":1,"method":"session.open","params":{"subject":"emily"}})" "\n"
+         R"({"jsonrpc":"2.0","id":2,"method":"queue.add","params":{"items":[{"expression":"a"},{"expression":"b"}]}})" "\n"
+         R"({"jsonrpc":"2.0","id":3,"method":"queue.remove","params":{"item_id":"q1"}})" "\n"
+         R"({"jsonrpc":"2.0","id":4,"method":"queue.list"})" "\n"
+         R"({"jsonrpc":"2.0","id":5,"method":"capture.start","params":{"expression":"smile"}})" "\n"
+         R"({"jsonrpc":"2.0","id":6,"method":"capture.start","params":{}})" "\n");
+  std::map<int, json> answers;
+  for (int i = 0; i < 6; ++i) {
+    const json a = r.response();
+    ASSERT_TRUE(a.is_object()) << "answer " << i;
+    answers[a.at("id").get<int>()] = a;
+  }
+  EXPECT_TRUE(answers[1].contains("result")) << answers[1].dump();
+  EXPECT_EQ(answers[2].at("result").at("items").size(), 2u) << answers[2].dump();
+  EXPECT_EQ(answers[3].at("result").at("removed"), "q1") << answers[3].dump();
+  const json list = answers[4].at("result").at("items");
+  ASSERT_EQ(list.size(), 1u) << answers[4].dump();
+  EXPECT_EQ(list[0].at("item_id"), "q2");
+  ASSERT_TRUE(answers[5].contains("result")) << answers[5].dump();  // the session was open by then
+  EXPECT_EQ(answers[6].at("error").at("data").at("reason"), "missing");
+  Conn c(daemon_->socket());
+  c.ok("capture.wait", {{"take_id", answers[5].at("result").at("take_id")}, {"timeout_s", 60}}, 70000);
+}
+
 TEST_F(BadInputTest, NamesWithSlashesOrDotsCreateNothing) {
   Conn c(daemon_->socket());
   for (const char* bad : {"../evil", "a/b", "..", ".hidden", "-dash", "", "x y", "ümlaut",
