@@ -13,3 +13,10 @@ add_executable(recon_filter_study recon_filter_study.cpp)
 target_link_libraries(recon_filter_study PRIVATE polarig_reconstruction opencv_imgcodecs CLI11::CLI11
   polarig_warnings)
 set_target_properties(recon_filter_study PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+
+# polarigd under 64 clients on its socket (runs the polarigd built beside it).
+add_executable(load_bench load_bench.cpp)
+target_link_libraries(load_bench PRIVATE polarig_config polarig_sim CLI11::CLI11 nlohmann_json::nlohmann_json
+  polarig_warnings)
+set_target_properties(load_bench PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+add_dependencies(load_bench polarigd)

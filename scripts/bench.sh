@@ -8,3 +8,6 @@ build/release/bin/sequencer_bench --takes "${TAKES:-20}"
 echo
 echo "== frame path"
 build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
+echo
+echo "== polarigd under 64 clients"
+build/release/bin/load_bench --takes "${LOAD_TAKES:-10}"

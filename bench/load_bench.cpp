@@ -1,0 +1,435 @@
+// The sequencer benchmark's take (polarized-gradient-15 on the embedded
+// simulated rig: 5 ms exposure, 10 ms readout, 1 ms light settle, 20 ms
+// polarizer switch) run through a real polarigd over its Unix socket, first
+// with no other client, then with 64 clients attached in the same run:
+//   - 32 connections polling rig.status in a loop (each sends the next
+//     request as soon as its answer arrives: 32 requests always waiting),
+//   - 16 connections subscribed to every event and reading them,
+//   - 16 connections subscribed to every event and never reading.
+// Reports, per phase, the take's actual/planned time (from take.json timing),
+// the largest shot slip (a shot's trigger offset from take start minus the
+// plan's, from take.json), rig.status latency under load, and the daemon's
+// RSS before and after.
+//
+//   build/release/bin/load_bench [--takes N] [--daemon PATH] [--dir DIR]
+//
+// Loopback only: everything goes over one Unix socket in a temporary directory.
+#include <fcntl.h>
+#include <poll.h>
+#include <signal.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <optional>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+
+#include "bench_util.h"
+
+namespace fs = std::filesystem;
+using nlohmann::json;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+double secondsSince(Clock::time_point t) {
+  return std::chrono::duration<double>(Clock::now() - t).count();
+}
+
+int connectUnix(const fs::path& path) {
+  const int fd = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) return -1;
+  sockaddr_un addr{};
+  addr.sun_family = AF_UNIX;
+  std::strncpy(addr.sun_path, path.c_str(), sizeof addr.sun_path - 1);
+  if (::connect(fd, reinterpret_cast<const sockaddr*>(&addr), sizeof addr) != 0) {
+    ::close(fd);
+    return -1;
+  }
+  return fd;
+}
+
+bool sendAll(int fd, const std::string& s) {
+  std::size_t off = 0;
+  while (off < s.size()) {
+    const ssize_t n = ::send(fd, s.data() + off, s.size() - off, MSG_NOSIGNAL);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) return false;
+    off += static_cast<std::size_t>(n);
+  }
+  return true;
+}
+
+std::string request(int id, const std::string& method, const json& params = json::object()) {
+  return json{{"jsonrpc", "2.0"}, {"id", id}, {"method", method}, {"params", params}}.dump() + "\n";
+}
+
+// A blocking client for the benchmark's own calls; skips events.
+class Control {
+ public:
+  explicit Control(int fd) : fd_(fd) {}
+  ~Control() {
+    if (fd_ >= 0) ::close(fd_);
+  }
+  // The answer's result, or nullopt (printing why) on an error or time-out.
+  std::optional<json> call(const std::string& method, const json& params, double timeout_s) {
+    const int id = next_id_++;
+    if (!sendAll(fd_, request(id, method, params))) {
+      std::fprintf(stderr, "%s: send failed\n", method.c_str());
+      return std::nullopt;
+    }
+    const auto deadline = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(timeout_s));
+    for (;;) {
+      const std::size_t nl = in_.find('\n');
+      if (nl != std::string::npos) {
+        const json msg = json::parse(in_.substr(0, nl), nullptr, false);
+        in_.erase(0, nl + 1);
+        if (!msg.is_object() || !msg.contains("id") || msg["id"] != id) continue;
+        if (msg.contains("error")) {
+          std::fprintf(stderr, "%s: %s\n", method.c_str(), msg["error"].dump().c_str());
+          return std::nullopt;
+        }
+        return msg["result"];
+      }
+      const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - Clock::now()).count();
+      if (left <= 0) {
+        std::fprintf(stderr, "%s: no answer in %.0f s\n", method.c_str(), timeout_s);
+        return std::nullopt;
+      }
+      pollfd p{fd_, POLLIN, 0};
+      if (::poll(&p, 1, static_cast<int>(left)) <= 0) continue;
+      char buf[65536];
+      const ssize_t n = ::recv(fd_, buf, sizeof buf, 0);
+      if (n <= 0) {
+        std::fprintf(stderr, "%s: connection closed\n", method.c_str());
+        return std::nullopt;
+      }
+      in_.append(buf, static_cast<std::size_t>(n));
+    }
+  }
+
+ private:
+  int fd_;
+  int next_id_ = 1;
+  std::string in_;
+};
+
+// The 64 clients. Pollers and readers each run on one thread that serves
+// all their connections with poll(), so the load on the daemon is 32
+// outstanding rig.status requests at all times without 64 client threads
+// competing with the daemon for the two cores' scheduler.
+class Load {
+ public:
+  Load(const fs::path& socket, int pollers, int readers, int deaf) {
+    for (int i = 0; i < pollers; ++i) poll_fds_.push_back(connectUnix(socket));
+    for (int i = 0; i < readers + deaf; ++i) {
+      const int fd = connectUnix(socket);
+      (i < readers ? read_fds_ : deaf_fds_).push_back(fd);
+      // Subscribed to every event; the answer is read with the events (or never).
+      if (fd >= 0) sendAll(fd, request(1, "events.subscribe", json{{"topics", json::array({""})}}));
+    }
+    for (int fd : poll_fds_) ok_ = ok_ && fd >= 0;
+    for (int fd : read_fds_) ok_ = ok_ && fd >= 0;
+    for (int fd : deaf_fds_) ok_ = ok_ && fd >= 0;
+  }
+  ~Load() {
+    stop();
+    for (auto* v : {&poll_fds_, &read_fds_, &deaf_fds_})
+      for (int fd : *v)
+        if (fd >= 0) ::close(fd);
+  }
+  bool ok() const { return ok_; }
+
+  void start(double max_seconds) {
+    const auto until = Clock::now() + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(max_seconds));
+    poll_thread_ = std::thread([this, until] { runPollers(until); });
+    read_thread_ = std::thread([this, until] { runReaders(until); });
+  }
+  void stop() {
+    stop_ = true;
+    if (poll_thread_.joinable()) poll_thread_.join();
+    if (read_thread_.joinable()) read_thread_.join();
+  }
+  // Only samples taken while `recording` is set count.
+  void record(bool on) { recording_ = on; }
+  const std::vector<double>& latenciesUs() const { return latencies_us_; }
+  std::uint64_t statusErrors() const { return status_errors_; }
+  std::uint64_t eventsRead() const { return events_read_; }
+  std::uint64_t droppedNotices() const { return dropped_notices_; }
+
+ private:
+  void runPollers(Clock::time_point until) {
+    const std::string line = request(7, "rig.status");
+    std::vector<std::string> in(poll_fds_.size());
+    std::vector<Clock::time_point> sent(poll_fds_.size());
+    std::vector<pollfd> pfds;
+    for (std::size_t i = 0; i < poll_fds_.size(); ++i) {
+      sent[i] = Clock::now();
+      sendAll(poll_fds_[i], line);
+      pfds.push_back({poll_fds_[i], POLLIN, 0});
+    }
+    char buf[65536];
+    while (!stop_ && Clock::now() < until) {
+      if (::poll(pfds.data(), pfds.size(), 100) <= 0) continue;
+      for (std::size_t i = 0; i < pfds.size(); ++i) {
+        if (!(pfds[i].revents & POLLIN)) continue;
+        const ssize_t n = ::recv(pfds[i].fd, buf, sizeof buf, MSG_DONTWAIT);
+        if (n <= 0) {
+          pfds[i].fd = -1;  // closed: stop polling it (counted as an error)
+          ++status_errors_;
+          continue;
+        }
+        in[i].append(buf, static_cast<std::size_t>(n));
+        std::size_t nl;
+        while ((nl = in[i].find('\n')) != std::string::npos) {
+          const auto now = Clock::now();
+          const bool good = in[i].find("\"result\"") < nl;
+          in[i].erase(0, nl + 1);
+          if (!good) ++status_errors_;
+          if (recording_ && latencies_us_.size() < kMaxSamples)
+            latencies_us_.push_back(std::chrono::duration<double, std::micro>(now - sent[i]).count());
+          sent[i] = now;
+          sendAll(pfds[i].fd, line);
+        }
+      }
+    }
+  }
+
+  void runReaders(Clock::time_point until) {
+    std::vector<pollfd> pfds;
+    for (int fd : read_fds_) pfds.push_back({fd, POLLIN, 0});
+    std::vector<std::string> in(pfds.size());
+    char buf[65536];
+    while (!stop_ && Clock::now() < until) {
+      if (::poll(pfds.data(), pfds.size(), 100) <= 0) continue;
+      for (std::size_t i = 0; i < pfds.size(); ++i) {
+        if (!(pfds[i].revents & POLLIN)) continue;
+        const ssize_t n = ::recv(pfds[i].fd, buf, sizeof buf, MSG_DONTWAIT);
+        if (n <= 0) {
+          pfds[i].fd = -1;
+          continue;
+        }
+        in[i].append(buf, static_cast<std::size_t>(n));
+        std::size_t nl;
+        while ((nl = in[i].find('\n')) != std::string::npos) {
+          if (in[i].find("\"events.dropped\"") < nl) ++dropped_notices_;
+          else if (in[i].find("\"method\":\"event\"") < nl) ++events_read_;
+          in[i].erase(0, nl + 1);
+        }
+      }
+    }
+  }
+
+  std::vector<int> poll_fds_, read_fds_, deaf_fds_;
+  bool ok_ = true;
+  std::atomic<bool> stop_{false};
+  std::atomic<bool> recording_{false};
+  std::thread poll_thread_, read_thread_;
+  static constexpr std::size_t kMaxSamples = 20'000'000;  // bounded: 160 MB at most
+  std::vector<double> latencies_us_;  // poller thread only until stop()
+  std::atomic<std::uint64_t> status_errors_{0};
+  std::atomic<std::uint64_t> events_read_{0};
+  std::atomic<std::uint64_t> dropped_notices_{0};
+};
+
+// One take's figures from its take.json.
+struct TakeFigures {
+  std::string status;
+  double ratio = 0;          // actual / planned duration
+  double max_slip_ms = 0;    // largest (actual - planned) trigger offset of a stored shot
+  int shots_retaken = 0;
+};
+
+TakeFigures readTake(const fs::path& dir) {
+  TakeFigures f;
+  std::ifstream in(dir / "take.json");
+  const json m = json::parse(in, nullptr, false);
+  if (m.is_discarded()) return f;
+  f.status = m.value("status", "");
+  const json timing = m.value("timing", json::object());
+  f.ratio = timing.value("actual_over_planned", 0.0);
+  f.shots_retaken = timing.value("shots_retaken", 0);
+  // The plan's trigger offsets by protocol index: a re-shot shot is measured
+  // against where the plan put it, not against its re-timed deadline.
+  std::map<int, double> planned;
+  for (const json& s : m["plan"].value("shots", json::array()))
+    planned[s.value("index", -1)] = s.value("trigger_ms", 0.0);
+  for (const json& s : m.value("shots", json::array())) {
+    if (s.value("superseded", false)) continue;
+    const auto it = planned.find(s.value("index", -1));
+    if (it == planned.end()) continue;
+    f.max_slip_ms = std::max(f.max_slip_ms, s.value("actual_ms", 0.0) - it->second);
+  }
+  return f;
+}
+
+long rssKiB(pid_t pid, const char* key = "VmRSS:") {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(in, line))
+    if (line.rfind(key, 0) == 0) return std::stol(line.substr(std::strlen(key)));
+  return -1;
+}
+
+struct Phase {
+  std::vector<double> ratios, slips_ms;
+  int failed = 0, retaken = 0;
+};
+
+// Runs `takes` takes one after the other; false when one could not run at all.
+bool runTakes(Control& ctl, int takes, const char* label, Phase& out) {
+  for (int i = 0; i < takes; ++i) {
+    auto started = ctl.call("capture.start", {{"expression", std::string(label) + std::to_string(i)}}, 30);
+    if (!started) return false;
+    auto ended = ctl.call("capture.wait", {{"take_id", (*started)["take_id"]}, {"timeout_s", 60}}, 70);
+    if (!ended) return false;
+    const TakeFigures f = readTake((*started)["path"].get<std::string>());
+    if (f.status != "complete") {
+      ++out.failed;
+      std::fprintf(stderr, "take %s: %s\n", (*started)["take_id"].get<std::string>().c_str(), f.status.c_str());
+      continue;
+    }
+    out.ratios.push_back(f.ratio);
+    out.slips_ms.push_back(f.max_slip_ms);
+    out.retaken += f.shots_retaken;
+  }
+  return true;
+}
+
+void printPhase(const char* name, const Phase& p) {
+  std::printf("%-10s takes complete %zu, failed %d, shots re-shot %d\n", name, p.ratios.size(), p.failed,
+              p.retaken);
+  std::printf("%-10s actual / planned: median %.4f, max %.4f; largest shot slip: median %.2f ms, max %.2f ms\n",
+              name, polarig::bench::median(p.ratios), polarig::bench::percentile(p.ratios, 100),
+              polarig::bench::median(p.slips_ms), polarig::bench::percentile(p.slips_ms, 100));
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"polarigd under client load"};
+  int takes = 10;
+  std::string daemon = (fs::canonical("/proc/self/exe").parent_path() / "polarigd").string();
+  std::string dir = (fs::temp_directory_path() / ("polarig-loadbench-" + std::to_string(getpid()))).string();
+  app.add_option("--takes", takes, "takes per phase (no clients, then 64 clients)");
+  app.add_option("--daemon", daemon, "the polarigd to measure");
+  app.add_option("--dir", dir, "socket and storage (same disk as a real session)");
+  CLI11_PARSE(app, argc, argv);
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);
+  ::signal(SIGPIPE, SIG_IGN);
+
+  fs::create_directories(dir);
+  const fs::path socket = fs::path(dir) / "polarigd.sock";
+  const fs::path log = fs::path(dir) / "polarigd.log";
+  const pid_t pid = ::fork();
+  if (pid == 0) {
+    const int fd = ::open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (fd >= 0) ::dup2(fd, 2), ::dup2(fd, 1);
+    const std::string storage = (fs::path(dir) / "data").string();
+    ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
+            "--log-level", "warn", static_cast<char*>(nullptr));
+    _exit(127);
+  }
+  int fd = -1;
+  for (int i = 0; i < 400 && fd < 0; ++i) {
+    fd = connectUnix(socket);
+    if (fd < 0) std::this_thread::sleep_for(std::chrono::milliseconds(25));
+  }
+  int rc = 1;
+  [&] {
+    if (fd < 0) {
+      std::fprintf(stderr, "polarigd (%s) did not open its socket; see %s\n", daemon.c_str(), log.c_str());
+      return;
+    }
+    Control ctl(fd);
+    if (!ctl.call("session.open", {{"subject", "loadbench"}}, 10)) return;
+    Phase warm;
+    if (!runTakes(ctl, 1, "warmup", warm)) return;
+
+    // rig.status with nobody else connected, between takes.
+    std::vector<double> idle_us;
+    for (int i = 0; i < 2000; ++i) {
+      const auto t = Clock::now();
+      if (!ctl.call("rig.status", json::object(), 5)) return;
+      idle_us.push_back(std::chrono::duration<double, std::micro>(Clock::now() - t).count());
+    }
+    const long rss_before = rssKiB(pid);
+
+    Phase quiet, loaded;
+    if (!runTakes(ctl, takes, "quiet", quiet)) return;
+    const long rss_quiet = rssKiB(pid);
+
+    Load load(socket, 32, 16, 16);
+    if (!load.ok()) {
+      std::fprintf(stderr, "could not connect the 64 clients\n");
+      return;
+    }
+    const auto load_start = Clock::now();
+    load.start(600);  // bounded: the take phase ends long before
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));
+    load.record(true);
+    const bool loaded_ok = runTakes(ctl, takes, "loaded", loaded);
+    load.record(false);
+    const double load_s = secondsSince(load_start);
+    const long rss_loaded = rssKiB(pid);
+    load.stop();
+    if (!loaded_ok) return;
+    auto status = ctl.call("rig.status", json::object(), 5);
+
+    const auto& lat = load.latenciesUs();
+    std::printf("load benchmark: polarigd %s, embedded sim rig (2 sim cameras 1024x768), polarized-gradient-15\n",
+                daemon.c_str());
+    std::printf("machine: %s\n", polarig::bench::machineLine().c_str());
+    std::printf("takes per phase: %d; load: 32 connections polling rig.status back to back, "
+                "16 subscribed and reading, 16 subscribed and never reading\n", takes);
+    printPhase("no load", quiet);
+    printPhase("64 clients", loaded);
+    const double q = polarig::bench::median(quiet.ratios), l = polarig::bench::median(loaded.ratios);
+    std::printf("median ratio loaded / quiet: %.4f\n", q > 0 ? l / q : 0.0);
+    std::printf("rig.status idle (1 client, 2000 calls): p50 %.3f ms, p99 %.3f ms, max %.3f ms\n",
+                polarig::bench::percentile(idle_us, 50) / 1e3, polarig::bench::percentile(idle_us, 99) / 1e3,
+                polarig::bench::percentile(idle_us, 100) / 1e3);
+    std::printf("rig.status under load (%zu calls, %.0f/s, %llu errors): p50 %.3f ms, p99 %.3f ms, max %.3f ms\n",
+                lat.size(), static_cast<double>(lat.size()) / load_s,
+                static_cast<unsigned long long>(load.statusErrors()), polarig::bench::percentile(lat, 50) / 1e3,
+                polarig::bench::percentile(lat, 99) / 1e3, polarig::bench::percentile(lat, 100) / 1e3);
+    std::printf("events read by the 16 readers: %llu; events.dropped notices: %llu; daemon events_dropped: %s\n",
+                static_cast<unsigned long long>(load.eventsRead()),
+                static_cast<unsigned long long>(load.droppedNotices()),
+                status ? (*status)["counters"].value("events_dropped", json(0)).dump().c_str() : "?");
+    std::printf("daemon RSS: %.1f MiB before, %.1f MiB after the quiet takes, %.1f MiB after the loaded takes "
+                "(peak %.1f MiB)\n",
+                rss_before / 1024.0, rss_quiet / 1024.0, rss_loaded / 1024.0, rssKiB(pid, "VmHWM:") / 1024.0);
+    double worst_slip = 0;
+    for (double s : loaded.slips_ms) worst_slip = std::max(worst_slip, s);
+    const bool pass = !loaded.ratios.empty() && loaded.failed == 0 && l <= 1.05 && worst_slip <= 2.0 &&
+                      polarig::bench::percentile(lat, 99) <= 1000.0;
+    std::printf("targets: loaded median <= 1.05, largest slip <= 2 ms, rig.status p99 <= 1 ms: %s\n",
+                pass ? "within targets" : "OUTSIDE targets");
+    rc = 0;
+  }();
+  ::kill(pid, SIGTERM);
+  int st = 0;
+  for (int i = 0; i < 600 && ::waitpid(pid, &st, WNOHANG) != pid; ++i)
+    std::this_thread::sleep_for(std::chrono::milliseconds(25));
+  if (::waitpid(pid, &st, WNOHANG) == 0) {
+    ::kill(pid, SIGKILL);
+    ::waitpid(pid, &st, 0);
+  }
+  if (rc == 0) fs::remove_all(dir);
+  else std::fprintf(stderr, "left %s for inspection\n", dir.c_str());
+  return rc;
+}
