@@ -331,6 +331,12 @@ int main(int argc, char** argv) {
   std::setvbuf(stdout, nullptr, _IOLBF, 0);
   ::signal(SIGPIPE, SIG_IGN);
 
+  std::string load_at_start;  // how busy the machine was: the figures depend on it
+  {
+    std::ifstream in("/proc/loadavg");
+    std::getline(in, load_at_start);
+    load_at_start = load_at_start.substr(0, load_at_start.find(' ', load_at_start.find(' ') + 1));
+  }
   fs::create_directories(dir);
   const fs::path socket = fs::path(dir) / "polarigd.sock";
   const fs::path log = fs::path(dir) / "polarigd.log";
@@ -392,7 +398,8 @@ int main(int argc, char** argv) {
     const auto& lat = load.latenciesUs();
     std::printf("load benchmark: polarigd %s, embedded sim rig (2 sim cameras 1024x768), polarized-gradient-15\n",
                 daemon.c_str());
-    std::printf("machine: %s\n", polarig::bench::machineLine().c_str());
+    std::printf("machine: %s; load average at start %s\n", polarig::bench::machineLine().c_str(),
+                load_at_start.c_str());
     std::printf("takes per phase: %d; load: 32 connections polling rig.status back to back, "
                 "16 subscribed and reading, 16 subscribed and never reading\n", takes);
     printPhase("no load", quiet);

@@ -618,9 +618,15 @@ TEST_F(ManualClockSequencerTest, StallWithinTheBoundsStillCompletes) {
   ASSERT_EQ(out.status, TakeStatus::Complete);
   const auto shots = obs_.captured();
   ASSERT_EQ(shots.size(), 15u);
-  // Every shot after the stall carries it in its slip against the plan.
-  for (std::size_t k = 5; k < shots.size(); ++k)
-    EXPECT_GE(shots[k].trigger_ns - shots[k].planned_trigger_ns, 20 * kMillisecond) << k;
+  // Every shot after the stall carries it in its slip against the plan,
+  // less what the sequencer was waiting for anyway when it came (at most a
+  // shot's spacing here: 1 ms exposure + 2 ms readout).
+  for (std::size_t k = 5; k < shots.size(); ++k) {
+    EXPECT_GE(shots[k].trigger_ns - shots[k].planned_trigger_ns, 17 * kMillisecond) << k;
+    EXPECT_LT(shots[k].trigger_ns - shots[k].planned_trigger_ns, 100 * kMillisecond) << k;
+  }
+  for (std::size_t k = 0; k < 5; ++k)
+    EXPECT_LT(shots[k].trigger_ns - shots[k].planned_trigger_ns, 2 * kMillisecond) << k;
 }
 
 TEST_F(ManualClockSequencerTest, TakeSpreadBeyondTheBoundFailsScheduleSlip) {
