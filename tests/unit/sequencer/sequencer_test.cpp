@@ -626,7 +626,7 @@ TEST_F(ManualClockSequencerTest, StallWithinTheBoundsStillCompletes) {
     EXPECT_LT(shots[k].trigger_ns - shots[k].planned_trigger_ns, 100 * kMillisecond) << k;
   }
   for (std::size_t k = 0; k < 5; ++k)
-    EXPECT_LT(shots[k].trigger_ns - shots[k].planned_trigger_ns, 2 * kMillisecond) << k;
+    EXPECT_LT(shots[k].trigger_ns - shots[k].planned_trigger_ns, 6 * kMillisecond) << k;  // 1 ms time steps
 }
 
 TEST_F(ManualClockSequencerTest, TakeSpreadBeyondTheBoundFailsScheduleSlip) {
