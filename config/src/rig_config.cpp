@@ -217,8 +217,8 @@ sequencer::SequencerOptions parseSequencer(Fields& f) {
   o.poll_interval_ns = static_cast<TimeNs>(f.num("poll_interval_us", 200.0, 10.0, 100'000.0) * 1e3);
   o.frame_inbox = static_cast<std::size_t>(f.integer("frame_inbox", 64, 4, 100000));
   o.light_table = f.boolean("light_table", false);
-  o.max_shot_slip_ns = msToNs(f.num("max_shot_slip_ms", 1000.0, 0.0, 3'600'000.0));
-  o.max_take_spread_factor = f.num("max_take_spread_factor", 4.0, 0.0, 1000.0);
+  o.max_shot_slip_ns = msToNs(f.num("max_shot_slip_ms", 2000.0, 0.0, 3'600'000.0));
+  o.max_take_spread_factor = f.num("max_take_spread_factor", 8.0, 0.0, 1000.0);
   f.noOthers();
   return o;
 }

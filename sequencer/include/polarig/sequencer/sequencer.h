@@ -53,10 +53,10 @@ struct SequencerOptions {
   // schedule back. Re-shoots count too (they take time), so these must leave
   // room for max_retries of them.
   // A shot's slip: its trigger time minus where the plan put it.
-  TimeNs max_shot_slip_ns = 1000 * kMillisecond;
+  TimeNs max_shot_slip_ns = 2000 * kMillisecond;
   // The take's triggers may span at most this times the plan's span (its
   // first to last trigger).
-  double max_take_spread_factor = 4.0;
+  double max_take_spread_factor = 8.0;
 };
 
 enum class TakeStatus { Complete, Failed, Aborted, Interrupted };
