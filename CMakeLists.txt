@@ -12,21 +12,47 @@ endif()
 option(POLARIG_WERROR "Treat warnings as errors" ON)
 option(POLARIG_BUILD_TESTS "Build the tests" ON)
 option(POLARIG_BUILD_BENCH "Build the benchmarks" ON)
+# A build for a reconstruction node (a cluster node, a workstation): the
+# reconstruction core and `polarig` only, without the daemon, the drivers, the
+# simulator or their libraries (docs/deploy.md).
+option(POLARIG_RECONSTRUCTION_ONLY "Build only the reconstruction core and the polarig command" OFF)
+include(GNUInstallDirs)
+# `install`/CPack's preinstall do not rebuild everything first: install what
+# was built (the package test runs after the build, on a loaded machine).
+set(CMAKE_SKIP_INSTALL_ALL_DEPENDENCY TRUE)
 
 # Strict warnings for our own targets only (not for third-party headers).
 add_library(polarig_warnings INTERFACE)
-target_compile_options(polarig_warnings INTERFACE
+# BUILD_INTERFACE: the installed package names this target (static libraries
+# list their private links) but must not hand our warnings to its users.
+set(polarig_warning_flags
   -Wall -Wextra -Wpedantic -Wshadow -Wnon-virtual-dtor -Wold-style-cast -Wcast-align
   -Woverloaded-virtual -Wimplicit-fallthrough -Wformat=2
   $<$<BOOL:${POLARIG_WERROR}>:-Werror>)
+target_compile_options(polarig_warnings INTERFACE "$<BUILD_INTERFACE:${polarig_warning_flags}>")
 
 find_package(Threads REQUIRED)
 find_package(PkgConfig REQUIRED)
 find_package(nlohmann_json 3 CONFIG REQUIRED)
-find_package(spdlog CONFIG REQUIRED)
 find_package(OpenCV 4 REQUIRED COMPONENTS core imgcodecs imgproc)
 find_package(Eigen3 3.3 NO_MODULE REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
+
+if(POLARIG_RECONSTRUCTION_ONLY)
+  message(STATUS "polarig: reconstruction core and polarig only (POLARIG_RECONSTRUCTION_ONLY)")
+  add_subdirectory(common)
+  add_subdirectory(reconstruction)
+  add_subdirectory(cli)
+  if(POLARIG_BUILD_TESTS)
+    enable_testing()
+    find_package(GTest CONFIG REQUIRED)
+    add_subdirectory(tests)
+  endif()
+  add_subdirectory(packaging)
+  return()
+endif()
+
+find_package(spdlog CONFIG REQUIRED)
 
 # Hardware libraries: detected and reported here; their back ends come with
 # the hardware issue. Missing ones are said plainly, not silently skipped.
@@ -71,3 +97,4 @@ endif()
 if(POLARIG_BUILD_BENCH)
   add_subdirectory(bench)
 endif()
+add_subdirectory(packaging)

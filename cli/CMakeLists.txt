@@ -8,8 +8,9 @@ add_library(polarig_client STATIC src/client.cpp)
 target_include_directories(polarig_client PUBLIC include)
 target_link_libraries(polarig_client PUBLIC nlohmann_json::nlohmann_json PRIVATE polarig_warnings)
 
-add_library(polarig_cli STATIC src/app.cpp src/format.cpp src/watch.cpp)
+add_library(polarig_cli STATIC src/app.cpp src/batch.cpp src/format.cpp src/watch.cpp)
 target_include_directories(polarig_cli PUBLIC include PRIVATE src)
+target_compile_definitions(polarig_cli PRIVATE POLARIG_VERSION="${PROJECT_VERSION}")
 # socket_path.h is header-only; take polarig_common's include directory
 # without linking its compiled parts, so the CLI builds whatever state the
 # rest of common is in.

@@ -1,6 +1,6 @@
 # polarigd: joins every module. The service library is linked by the tests too.
-add_library(polarig_daemon STATIC src/capture_service.cpp src/hardware.cpp src/methods.cpp
-  src/reconstruction_worker.cpp src/worker.cpp)
+add_library(polarig_daemon STATIC src/capture_service.cpp src/config_check.cpp src/hardware.cpp src/methods.cpp
+  src/reconstruction_methods.cpp src/reconstruction_worker.cpp src/service_notify.cpp src/slurm_runner.cpp src/worker.cpp)
 target_include_directories(polarig_daemon PUBLIC src)
 target_compile_definitions(polarig_daemon PUBLIC POLARIG_VERSION="${PROJECT_VERSION}")
 target_link_libraries(polarig_daemon PUBLIC polarig_config polarig_sequencer polarig_storage
@@ -17,6 +17,16 @@ foreach(backend aravis v4l2 modbus gpio ftdi)
 endforeach()
 if(TARGET polarig_backend_aravis)
   target_link_libraries(polarig_daemon PRIVATE PkgConfig::ARAVIS)  # discovery in hardware.cpp
+endif()
+
+# sd_notify and the journal (Type=notify service, docs/deploy.md); without
+# libsystemd polarigd runs as before and says so when systemd expects READY=1.
+pkg_check_modules(LIBSYSTEMD IMPORTED_TARGET libsystemd)
+if(LIBSYSTEMD_FOUND)
+  target_link_libraries(polarig_daemon PRIVATE PkgConfig::LIBSYSTEMD)
+  target_compile_definitions(polarig_daemon PRIVATE POLARIG_HAVE_LIBSYSTEMD=1)
+else()
+  message(STATUS "polarig: libsystemd not found: no sd_notify (scripts/install-deps.sh installs libsystemd-dev)")
 endif()
 
 add_executable(polarigd src/main.cpp)

@@ -6,7 +6,7 @@ add_library(polarig_drivers STATIC
   src/link_supervisor.cpp
   src/roles.cpp
   src/registry.cpp)
-target_include_directories(polarig_drivers PUBLIC include)
+target_include_directories(polarig_drivers PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include>)
 target_link_libraries(polarig_drivers PUBLIC polarig_common nlohmann_json::nlohmann_json spdlog::spdlog
   PRIVATE polarig_warnings)
 

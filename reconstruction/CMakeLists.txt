@@ -5,7 +5,7 @@ add_library(polarig_reconstruction STATIC
   src/plan.cpp
   src/recon_camera.cpp
   src/take_io.cpp)
-target_include_directories(polarig_reconstruction PUBLIC include ${OpenCV_INCLUDE_DIRS})
+target_include_directories(polarig_reconstruction PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(polarig_reconstruction
   PUBLIC polarig_common nlohmann_json::nlohmann_json opencv_core
   PRIVATE opencv_imgcodecs opencv_imgproc Eigen3::Eigen Threads::Threads polarig_warnings)

@@ -11,6 +11,7 @@ PACKAGES=(
   libaravis-dev aravis-tools libmodbus-dev libgpiod-dev libusb-1.0-0-dev libv4l-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   socat python3 python3-pymodbus python3-serial python3-serial-asyncio mbpoll iproute2
+  libsystemd-dev dpkg-dev slurm-wlm munge
 )
 
 if [ "$(id -u)" -eq 0 ]; then

@@ -12,6 +12,7 @@
 #include <optional>
 #include <sstream>
 
+#include "batch.h"
 #include "context.h"
 #include "polarig/cli/format.h"
 #include "polarig/common/socket_path.h"
@@ -170,6 +171,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   // Global options may follow the subcommand too: `polarig rig status --json`.
   app.fallthrough();
   app.require_subcommand(1);
+  app.set_version_flag("--version", "polarig " POLARIG_VERSION);
   app.footer(
       "Exit codes: 0 ok; 1 the daemon returned an error (or the take did not complete); 2 usage;\n"
       "3 cannot connect / daemon gone; 4 timeout; 130 Ctrl-C while waiting. See docs/cli.md.");
@@ -486,7 +488,14 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   std::string recon_dir, recon_camera;
   int recon_threads = 2;
   auto* recon = app.add_subcommand("reconstruct", "normal and albedo maps of a take on disk (no daemon)");
-  recon->add_option("TAKE_DIR", recon_dir, "the take directory (holds take.json)")->required();
+  recon->add_option("TAKE_DIR", recon_dir, "the take directory (holds take.json)");
+  BatchOptions batch;
+  recon->add_option("--session", batch.sessions, "every complete take of this session directory (repeatable)");
+  recon->add_option("--runner", batch.runner, "with --session: local (here, default) or slurm (through polarigd)")
+      ->check(CLI::IsMember({"local", "slurm"}));
+  recon->add_flag("--only-missing", batch.only_missing, "with --session: skip takes that have every camera's maps");
+  recon->add_option("--wait-timeout", batch.timeout_s, "with --runner slurm: seconds to wait for the last take (default 3600)")
+      ->check(CLI::PositiveNumber);
   auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
   recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
       ->check(CLI::PositiveNumber);
@@ -506,6 +515,18 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       o.threads = recon_threads;
       o.diffuse_normal_sigma_px = recon_sigma_d;
       o.specular_normal_sigma_px = recon_sigma_s;
+      if (!batch.sessions.empty()) {
+        if (!recon_dir.empty()) {
+          ctx.err() << "polarig: reconstruct: give TAKE_DIR or --session, not both\n";
+          return kExitUsage;
+        }
+        batch.recon = o;
+        return runReconstructSessions(ctx, batch);
+      }
+      if (recon_dir.empty()) {
+        ctx.err() << "polarig: reconstruct: TAKE_DIR or --session DIR is required\n";
+        return kExitUsage;
+      }
       auto r = reconstruction::reconstructTake(recon_dir, o);
       if (!r) {
         // One line naming the file or shot; bad input is exit status 2.

@@ -369,6 +369,32 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
       rig.diffuse_normal_sigma_px = r.num("diffuse_normal_sigma_px", 0.0, 0.0, 20.0);
     if (r.has("specular_normal_sigma_px"))
       rig.specular_normal_sigma_px = r.num("specular_normal_sigma_px", 0.0, 0.0, 20.0);
+    rig.reconstruction_runner = r.str("runner", std::string("local"));
+    if (rig.reconstruction_runner != "local" && rig.reconstruction_runner != "slurm")
+      r.fail("runner", "must be \"local\" or \"slurm\"");
+    if (r.has("slurm")) {
+      Fields s(r.raw("slurm"), source, "reconstruction.slurm");
+      SlurmOptions& o = rig.slurm;
+      o.partition = s.str("partition", std::string());
+      o.account = s.str("account", std::string());
+      o.time_limit = s.str("time_limit", o.time_limit);
+      o.mem = s.str("mem", std::string());
+      o.cpus_per_task = static_cast<int>(s.integer("cpus_per_task", 2, 1, 256));
+      if (s.has("extra_args")) {
+        const json& a = s.raw("extra_args");
+        if (!a.is_array()) s.fail("extra_args", "must be a list of strings");
+        for (const auto& v : a) {
+          if (!v.is_string()) s.fail("extra_args", "must be a list of strings");
+          o.extra_args.push_back(v.get<std::string>());
+        }
+      }
+      o.max_retries = static_cast<int>(s.integer("max_retries", 2, 0, 20));
+      o.poll_interval_s = s.num("poll_interval_s", 2.0, 0.1, 600.0);
+      o.polarig_command = s.str("polarig_command", o.polarig_command);
+      o.bin_dir = s.str("bin_dir", std::string());
+      o.probe_timeout_s = s.num("probe_timeout_s", 300.0, 1.0, 86400.0);
+      s.noOthers();
+    }
     r.noOthers();
   }
   top.noOthers();

@@ -20,7 +20,7 @@
 #include "polarig/drivers/registry.h"
 #include "polarig/sequencer/sequencer.h"
 #include "polarig/storage/session_store.h"
-#include "reconstruction_worker.h"
+#include "reconstruction_runner.h"
 #include "worker.h"
 
 namespace polarig::daemon {
@@ -83,7 +83,7 @@ class CaptureService {
   Result<json> simFault(const json& params);
 
   // Where complete takes go to be reconstructed (none: not reconstructed).
-  void setReconstruction(ReconstructionWorker* worker) { recon_ = worker; }
+  void setReconstruction(ReconstructionRunner* runner) { recon_ = runner; }
   // A take's reconstruction verdict: into its take.json and into the answer
   // capture.wait gives for it. Any thread.
   void recordQc(const std::string& take_id, const std::filesystem::path& take_dir, const json& qc);
@@ -157,7 +157,7 @@ class CaptureService {
   std::string lock_owner_;
   std::map<std::string, std::uint64_t> counters_;
   std::function<std::uint64_t()> events_dropped_;
-  ReconstructionWorker* recon_ = nullptr;
+  ReconstructionRunner* recon_ = nullptr;
   Prober prober_;
   AttachmentSource attachment_source_;
   std::vector<Answer> probe_waiters_;  // under mutex_; non-empty while a probe runs

@@ -12,8 +12,13 @@
 #include <spdlog/spdlog.h>
 
 #include "capture_service.h"
+#include "config_check.h"
 #include "hardware.h"
 #include "methods.h"
+#include "reconstruction_methods.h"
+#include "reconstruction_worker.h"
+#include "service_notify.h"
+#include "slurm_runner.h"
 #include "polarig/common/socket_path.h"
 #include "polarig/config/rig_config.h"
 #include "polarig/drivers/link_supervisor.h"
@@ -46,16 +51,19 @@ polarig::reconstruction::ReconOptions reconOptions(const polarig::config::RigCon
 int main(int argc, char** argv) {
   using namespace polarig;
   CLI::App app{"polarigd: light-stage capture daemon"};
-  std::string config_file, socket_flag, storage_flag, log_level = "info";
+  std::string config_file, socket_flag, storage_flag, log_level = "info", check_config_file;
   app.add_option("--config", config_file, "rig config (JSON); default: the embedded simulated rig");
   app.add_option("--socket", socket_flag, "Unix socket path");
   app.add_option("--storage", storage_flag, "storage root (overrides the config)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
+  app.add_option("--check-config", check_config_file,
+                 "validate a rig config without opening devices; exit 0 (ok) or 2 (bad)");
   app.set_version_flag("--version", "polarigd " POLARIG_VERSION);
   CLI11_PARSE(app, argc, argv);
+  if (!check_config_file.empty()) return daemon::checkConfigFile(check_config_file, std::cout, std::cerr);
 
-  auto logger = spdlog::stderr_color_mt("polarigd");
+  auto logger = daemon::makeDaemonLogger("polarigd");
   spdlog::set_default_logger(logger);
   spdlog::set_level(spdlog::level::from_str(log_level));
   spdlog::set_pattern("%Y-%m-%d %H:%M:%S.%e %^%l%$ %v");
@@ -123,14 +131,22 @@ int main(int argc, char** argv) {
     probe["trigger_check"] = seq.checkTrigger().toJson();  // does each camera expose on the rig's trigger?
     return probe;
   });
-  std::unique_ptr<daemon::ReconstructionWorker> recon;
+  std::unique_ptr<daemon::ReconstructionRunner> recon;
   if (cfg.reconstruct_after_take) {
-    recon = std::make_unique<daemon::ReconstructionWorker>(
-        cfg.reconstruction_queue, reconOptions(cfg),
-        [&server](const std::string& type, nlohmann::json fields) { server.publish(type, std::move(fields)); },
-        [&service](const std::string& take_id, const std::filesystem::path& dir, const nlohmann::json& qc) {
-          service.recordQc(take_id, dir, qc);
-        });
+    auto publish = [&server](const std::string& type, nlohmann::json fields) {
+      server.publish(type, std::move(fields));
+    };
+    auto record_qc = [&service](const std::string& take_id, const std::filesystem::path& dir,
+                                const nlohmann::json& qc) { service.recordQc(take_id, dir, qc); };
+    if (cfg.reconstruction_runner == "slurm") {
+      auto slurm = std::make_unique<daemon::SlurmRunner>(cfg.slurm, cfg.storage.root, daemon::reconstructFlags(cfg),
+                                                         cfg.reconstruction_queue, publish, record_qc);
+      slurm->start();  // probes the shared storage, then finds the jobs a previous run left
+      recon = std::move(slurm);
+    } else {
+      recon = std::make_unique<daemon::ReconstructionWorker>(cfg.reconstruction_queue, reconOptions(cfg), publish,
+                                                             record_qc);
+    }
     service.setReconstruction(recon.get());
   }
   for (drivers::Device* d : rig.value()->all())
@@ -141,7 +157,15 @@ int main(int argc, char** argv) {
   drivers::LinkSupervisor links(rig.value()->all(), drivers::LinkSupervisorOptions{}, [&seq] { return !seq.busy(); });
   links.start();
   daemon::registerMethods(server, service);
+  daemon::registerReconstructionMethods(server, recon.get(), cfg.storage.root);
   server.start();
+  // Under systemd (Type=notify): ready now that the devices are open and the
+  // socket listens; the watchdog pings while the socket answers.
+  daemon::ServiceNotifier notifier;
+  notifier.ready("rig \"" + cfg.name + "\" ready, socket " + socket_path);
+  notifier.startWatchdog([socket_path](std::chrono::milliseconds deadline) {
+    return daemon::socketAnswersStatus(socket_path, deadline);
+  });
   spdlog::info("polarigd {} ready: rig \"{}\" ({}), {} cameras, socket {}, storage {}", POLARIG_VERSION,
                cfg.name, rig.value()->allSimulated() ? "simulated" : "hardware",
                rig.value()->cameras().size(), socket_path, cfg.storage.root.string());
@@ -149,6 +173,8 @@ int main(int argc, char** argv) {
   int sig = 0;
   sigwait(&stop_signals, &sig);
   spdlog::info("{}: stopping; the take in progress (if any) ends interrupted", sig == SIGTERM ? "SIGTERM" : "SIGINT");
+  notifier.stopping("stopping: the take in progress (if any) ends interrupted");
+  notifier.stopWatchdog();
   links.stop();
   service.shutdown(clock.now() + 10 * kSecond);
   if (recon) recon->stop();

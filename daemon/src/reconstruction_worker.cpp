@@ -8,11 +8,8 @@
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::daemon {
-namespace {
 
-// take.json's "qc": the verdict and the per-camera fractions an operator
-// acts on; the full metrics stay in recon/<camera>/recon.json.
-nlohmann::json qcOf(const nlohmann::json& metrics, double seconds) {
+nlohmann::json qcFromMetrics(const nlohmann::json& metrics, double seconds) {
   nlohmann::json cameras = nlohmann::json::object();
   const nlohmann::json per_camera = metrics.value("cameras", nlohmann::json::object());
   for (const auto& [id, m] : per_camera.items()) {
@@ -29,8 +26,6 @@ nlohmann::json qcOf(const nlohmann::json& metrics, double seconds) {
           {"cameras", cameras},
           {"seconds", seconds}};
 }
-
-}  // namespace
 
 ReconstructionWorker::ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options,
                                            Publish publish, RecordQc record_qc)
@@ -122,7 +117,7 @@ void ReconstructionWorker::run() {
       ++(r ? completed_ : failed_);
     }
     if (r) {
-      recordQc(job, qcOf(r->metrics, r->seconds));
+      recordQc(job, qcFromMetrics(r->metrics, r->seconds));
       spdlog::info("[{}] reconstructed in {:.2f} s{}", job.take_id, r->seconds,
                    r->metrics.value("retake_advised", false) ? ": retake advised" : "");
       publish_("reconstruction.completed", {{"take_id", job.take_id}, {"path", job.dir.string()},

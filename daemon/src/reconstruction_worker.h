@@ -1,4 +1,4 @@
-// Reconstructs complete takes in the background. One thread at SCHED_IDLE (it
+// The `local` reconstruction runner: reconstructs complete takes in the background. One thread at SCHED_IDLE (it
 // and the library's own threads, which inherit the policy, get only the CPU
 // that capture leaves unused, so reconstruction never slows a take), fed by a
 // bounded queue: when it falls behind, capture goes on, waiting takes are
@@ -19,28 +19,26 @@
 #include <nlohmann/json.hpp>
 
 #include "polarig/reconstruction/reconstruct.h"
+#include "reconstruction_runner.h"
 
 namespace polarig::daemon {
 
-class ReconstructionWorker {
+class ReconstructionWorker final : public ReconstructionRunner {
  public:
-  using Publish = std::function<void(const std::string&, nlohmann::json)>;
-  // Stores a take's QC verdict (take.json "qc") once its reconstruction ended.
-  using RecordQc = std::function<void(const std::string& take_id, const std::filesystem::path& take_dir,
-                                      const nlohmann::json& qc)>;
   // `options` (motion threshold, normal filters) is used for every take.
   ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options, Publish publish,
                        RecordQc record_qc = {});
-  ~ReconstructionWorker();
+  ~ReconstructionWorker() override;
 
-  void submit(const std::string& take_id, const std::filesystem::path& take_dir);
+  std::string name() const override { return "local"; }
+  void submit(const std::string& take_id, const std::filesystem::path& take_dir) override;
   // Cancels the take in progress at its next step (its recon/ stays as it
   // was; its qc says "skipped", reason "shutdown") and lifts the worker out
   // of SCHED_IDLE so that step comes soon even on a busy machine; takes
   // still waiting are left for `polarig reconstruct`, counted as skipped.
-  void stop();
+  void stop() override;
   // reconstructions_{waiting, completed, failed, skipped}
-  nlohmann::json counters() const;
+  nlohmann::json counters() const override;
 
  private:
   struct Job {

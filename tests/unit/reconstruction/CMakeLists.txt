@@ -4,6 +4,9 @@ polarig_add_test(reconstruction_tests
 target_compile_definitions(reconstruction_tests PRIVATE POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>")
 add_dependencies(reconstruction_tests polarig)
 
+if(NOT TARGET polarigd)
+  return()  # a POLARIG_RECONSTRUCTION_ONLY build
+endif()
 # End to end against the simulator through the real daemon (label sim,
 # RUN_SERIAL like tests/sim: it starts its own polarigd).
 add_executable(reconstruction_sim_tests sim_accuracy_test.cpp)

@@ -43,6 +43,18 @@ struct ServerConfig {
   std::size_t event_buffer = 1024;
 };
 
+// reconstruction.slurm: how the slurm runner submits (docs/config.md).
+struct SlurmOptions {
+  std::string partition, account, time_limit = "01:00:00", mem;  // sbatch --partition ...; empty: not passed
+  int cpus_per_task = 2;                 // also the reconstruction's --threads
+  std::vector<std::string> extra_args;   // more sbatch arguments, as given
+  int max_retries = 2;                   // a failed camera task is resubmitted this often
+  double poll_interval_s = 2.0;          // squeue/scontrol polling
+  std::string polarig_command = "polarig";  // the command on the nodes
+  std::string bin_dir;                   // where sbatch, scontrol, scancel are; empty: PATH
+  double probe_timeout_s = 300;          // the start-up probe job (the shared storage check)
+};
+
 struct RigConfig {
   std::string source;  // file path, or "<embedded sim rig>"
   std::string name;
@@ -59,6 +71,8 @@ struct RigConfig {
   std::size_t reconstruction_queue = 4;           // takes waiting for reconstruction, at most
   // Normal filters (pixels); unset: the reconstruction library's defaults.
   std::optional<double> diffuse_normal_sigma_px, specular_normal_sigma_px;
+  std::string reconstruction_runner = "local";    // "local" (in polarigd) or "slurm"
+  SlurmOptions slurm;
 };
 
 // The embedded simulated rig (config/rig.sim.json, compiled in).

@@ -1,0 +1,12 @@
+# Another project using the installed reconstruction core (and driver kit).
+cmake_minimum_required(VERSION 3.25)
+project(polarig_consumer LANGUAGES CXX)
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+find_package(polarig 0.1 CONFIG REQUIRED)
+add_executable(recon_consumer recon_consumer.cpp)
+target_link_libraries(recon_consumer PRIVATE polarig::reconstruction)
+if(TARGET polarig::drivers)
+  add_executable(kit_consumer kit_consumer.cpp)
+  target_link_libraries(kit_consumer PRIVATE polarig::drivers)
+endif()
