@@ -12,6 +12,7 @@ PACKAGES=(
   libgtest-dev libgmock-dev libbenchmark-dev
   clang libclang-rt-14-dev
   socat python3 python3-pymodbus python3-serial python3-serial-asyncio mbpoll iproute2
+  libsystemd-dev dpkg-dev slurm-wlm munge
 )
 
 if [ "$(id -u)" -eq 0 ]; then

@@ -37,6 +37,7 @@
 #include "reconstruction_worker.h"
 #include "rig_lock.h"
 #include "take_results.h"
+#include "reconstruction_runner.h"
 #include "worker.h"
 
 namespace polarig::daemon {
@@ -106,7 +107,7 @@ class CaptureService final : private FlowHost {
   Result<Command> simFault(const json& params);
 
   // Where complete takes go to be reconstructed (none: not reconstructed).
-  void setReconstruction(ReconstructionWorker* worker) { recon_ = worker; }
+  void setReconstruction(ReconstructionRunner* runner) { recon_ = runner; }
   // A take's reconstruction verdict: into its take.json and into the answer
   // capture.wait gives for it. Any thread.
   void recordQc(const std::string& take_id, const std::filesystem::path& take_dir, const json& qc);
@@ -172,7 +173,7 @@ class CaptureService final : private FlowHost {
   // Fixed keys, made in the constructor: updated without mutex_.
   std::map<std::string, std::atomic<std::uint64_t>> counters_;
   std::function<std::uint64_t()> events_dropped_;
-  ReconstructionWorker* recon_ = nullptr;
+  ReconstructionRunner* recon_ = nullptr;
   Prober prober_;
   AttachmentSource attachment_source_;
   std::vector<Answer> probe_waiters_;  // under mutex_; non-empty while a probe runs
