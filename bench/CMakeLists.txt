@@ -1,6 +1,6 @@
 # Benchmarks (not tests): scripts/bench.sh runs them and prints the figures;
 # docs/benchmarks.md keeps the results with the machine they ran on.
-foreach(b sequencer_bench frame_path_bench recon_bench)
+foreach(b sequencer_bench frame_path_bench recon_bench sim_render_bench)
   add_executable(${b} ${b}.cpp)
   target_link_libraries(${b} PRIVATE polarig_config polarig_sequencer polarig_sim polarig_storage
     CLI11::CLI11 spdlog::spdlog polarig_warnings)

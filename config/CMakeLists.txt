@@ -4,7 +4,8 @@ set(POLARIG_EMBEDDED_JSON
   ${CMAKE_CURRENT_SOURCE_DIR}/rig.sim.json
   ${CMAKE_CURRENT_SOURCE_DIR}/protocols/polarized-gradient-15.json
   ${CMAKE_CURRENT_SOURCE_DIR}/protocols/polarized-gradient-8.json
-  ${CMAKE_CURRENT_SOURCE_DIR}/protocols/lambertian-3.json)
+  ${CMAKE_CURRENT_SOURCE_DIR}/protocols/lambertian-3.json
+  ${CMAKE_CURRENT_SOURCE_DIR}/protocols/charuco-calibration.json)
 set(embedded_cpp ${CMAKE_CURRENT_BINARY_DIR}/embedded_config.cpp)
 # A CMake list would split into several arguments; pass the files '|'-joined.
 string(REPLACE ";" "|" embedded_arg "${POLARIG_EMBEDDED_JSON}")

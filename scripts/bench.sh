@@ -8,3 +8,6 @@ build/release/bin/sequencer_bench --takes "${TAKES:-20}"
 echo
 echo "== frame path"
 build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
+echo
+echo "== sim rendering, ellipsoid vs face"
+build/release/bin/sim_render_bench --rounds "${SIM_ROUNDS:-3}" --frames "${SIM_FRAMES:-30}"

@@ -2,6 +2,8 @@
 # (sim/README.md describes the model).
 add_library(polarig_sim STATIC
   src/world.cpp
+  src/lens.cpp
+  src/board.cpp
   src/scene.cpp
   src/devices.cpp
   src/camera.cpp
@@ -9,7 +11,7 @@ add_library(polarig_sim STATIC
 target_include_directories(polarig_sim PUBLIC include)
 target_link_libraries(polarig_sim
   PUBLIC polarig_drivers nlohmann_json::nlohmann_json
-  PRIVATE opencv_core opencv_imgcodecs Eigen3::Eigen spdlog::spdlog polarig_warnings)
+  PRIVATE opencv_core opencv_imgcodecs opencv_aruco Eigen3::Eigen spdlog::spdlog polarig_warnings)
 target_include_directories(polarig_sim SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
 # Lets the per-pixel noise loop use vector sqrt (no errno for negative input,
 # which cannot occur there).

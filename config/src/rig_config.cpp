@@ -168,6 +168,14 @@ drivers::CameraCalibration parseCalibration(const json& j, const std::string& so
                        m[2] * (m[3] * m[7] - m[4] * m[6]);
     if (det < 0) f.fail("rotation", "has determinant -1 (a reflection, not a rotation)");
   }
+  if (f.has("distortion")) {
+    const json& k = f.raw("distortion");
+    if (!k.is_array() || k.size() != 5) f.fail("distortion", "must be [k1, k2, p1, p2, k3] (OpenCV's order)");
+    for (std::size_t i = 0; i < 5; ++i) {
+      if (!k[i].is_number()) f.fail("distortion", "must be [k1, k2, p1, p2, k3] (OpenCV's order)");
+      c.distortion[i] = k[i].get<double>();
+    }
+  }
   if (f.has("translation")) {
     const json& t = f.raw("translation");
     if (!t.is_array() || t.size() != 3) f.fail("translation", "must be [tx, ty, tz] in metres");
@@ -251,6 +259,42 @@ std::vector<Vec3> fibonacciSphere(int count) {
   return out;
 }
 
+// OpenCV 4.6's predefined ArUco dictionaries and how many markers each holds.
+static const std::map<std::string, int>& arucoDictionaries() {
+  static const std::map<std::string, int> d = {
+      {"DICT_4X4_50", 50},     {"DICT_4X4_100", 100},   {"DICT_4X4_250", 250},   {"DICT_4X4_1000", 1000},
+      {"DICT_5X5_50", 50},     {"DICT_5X5_100", 100},   {"DICT_5X5_250", 250},   {"DICT_5X5_1000", 1000},
+      {"DICT_6X6_50", 50},     {"DICT_6X6_100", 100},   {"DICT_6X6_250", 250},   {"DICT_6X6_1000", 1000},
+      {"DICT_7X7_50", 50},     {"DICT_7X7_100", 100},   {"DICT_7X7_250", 250},   {"DICT_7X7_1000", 1000},
+      {"DICT_ARUCO_ORIGINAL", 1024}, {"DICT_APRILTAG_16h5", 30}, {"DICT_APRILTAG_25h9", 35},
+      {"DICT_APRILTAG_36h10", 2320}, {"DICT_APRILTAG_36h11", 587}};
+  return d;
+}
+
+static BoardSpec parseBoard(const json& j, const std::string& source, const std::string& path) {
+  Fields f(j, source, path);
+  BoardSpec b;
+  b.type = f.str("type");
+  if (b.type != "charuco") f.fail("type", "must be \"charuco\"");
+  b.squares_x = f.integer("squares_x", std::nullopt, 3, 64);
+  b.squares_y = f.integer("squares_y", std::nullopt, 3, 64);
+  // OpenCV 4.6 lays out a board with an even number of rows unlike 4.5 and
+  // 4.7+ (setLegacyPattern): an odd count reads the same everywhere.
+  if (b.squares_y % 2 == 0) f.fail("squares_y", "must be odd (OpenCV versions disagree on even-row boards)");
+  b.square_m = f.num("square_m", std::nullopt, 1e-4, 2.0);
+  b.marker_m = f.num("marker_m", std::nullopt, 1e-4, 2.0);
+  if (b.marker_m >= b.square_m) f.fail("marker_m", "must be smaller than square_m");
+  b.dictionary = f.str("dictionary");
+  const auto it = arucoDictionaries().find(b.dictionary);
+  if (it == arucoDictionaries().end())
+    f.fail("dictionary", "is not an OpenCV ArUco dictionary name (e.g. DICT_5X5_100)");
+  if (b.squares_x * b.squares_y / 2 > it->second)
+    f.fail("dictionary", b.dictionary + " holds " + std::to_string(it->second) + " markers; the board needs " +
+                             std::to_string(b.squares_x * b.squares_y / 2));
+  f.noOthers();
+  return b;
+}
+
 CaptureProtocol parseProtocol(const json& j, const std::string& source, int led_count) {
   Fields f(j, source, "");
   CaptureProtocol p;
@@ -275,6 +319,7 @@ CaptureProtocol parseProtocol(const json& j, const std::string& source, int led_
     s.noOthers();
     p.shots.push_back(spec);
   }
+  if (f.has("board")) p.board = parseBoard(f.raw("board"), source, "board");
   f.noOthers();
   return p;
 }
@@ -359,6 +404,16 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
   if (top.has("sim")) {
     rig.sim = top.raw("sim");
     if (!rig.sim.is_object()) top.fail("sim", "must be an object");
+    // The sim World reads the rest itself; a misspelt shape must not pass silently.
+    if (rig.sim.contains("head")) {
+      const json& h = rig.sim.at("head");
+      if (!h.is_object()) top.fail("sim.head", "must be an object");
+      if (h.contains("shape") && !(h.at("shape") == "face" || h.at("shape") == "ellipsoid"))
+        top.fail("sim.head.shape", "must be \"face\" or \"ellipsoid\"");
+      if (h.contains("supersample") &&
+          !(h.at("supersample").is_number_integer() && h.at("supersample") >= 0 && h.at("supersample") <= 8))
+        top.fail("sim.head.supersample", "must be an integer 0..8");
+    }
   }
   if (top.has("reconstruction")) {
     Fields r(top.raw("reconstruction"), source, "reconstruction");

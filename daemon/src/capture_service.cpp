@@ -1,5 +1,6 @@
 #include "capture_service.h"
 
+#include <algorithm>
 #include <random>
 #include <sstream>
 
@@ -387,6 +388,11 @@ Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
   for (const auto& s : protocol->shots)
     shots.push_back({{"pattern", s.pattern.name()}, {"polarization", toString(s.polarization)}});
   header.protocol = {{"name", protocol->name}, {"shots", shots}};
+  if (protocol->board) {  // SESSION_FORMAT.md 1.1: a calibration take names its board
+    const BoardSpec& b = *protocol->board;
+    header.extra["board"] = {{"type", b.type}, {"squares_x", b.squares_x}, {"squares_y", b.squares_y},
+                             {"square_m", b.square_m}, {"marker_m", b.marker_m}, {"dictionary", b.dictionary}};
+  }
   header.leds = json::array();
   for (const auto& w : rig_.leds()) header.leds.push_back({w[0], w[1], w[2]});
   header.cameras = json::array();
@@ -400,11 +406,14 @@ Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
                               {"rotation", k.rotation}, {"translation", k.translation},
                               {"backend", c->backendName()},
                               {"exposure_ms", nsToMs(m.exposure_ns)}, {"readout_ms", nsToMs(m.readout_ns)}});
+    // SESSION_FORMAT.md 1.1: a camera without lens distortion has no field.
+    if (std::any_of(k.distortion.begin(), k.distortion.end(), [](double d) { return d != 0; }))
+      header.cameras.back()["distortion"] = k.distortion;
   }
   const sequencer::Plan plan = sequencer_.preview(protocol.value());
   header.plan = plan.toJson();
-  header.extra = {{"provenance", {{"daemon", "polarigd " POLARIG_VERSION}, {"rig", config_.name},
-                                  {"config", config_.source}, {"sim", rig_.allSimulated()}}}};
+  header.extra["provenance"] = {{"daemon", "polarigd " POLARIG_VERSION}, {"rig", config_.name},
+                                {"config", config_.source}, {"sim", rig_.allSimulated()}};
   auto recorder = store_.beginTake(header);
   if (!recorder) return std::move(recorder).error();
 

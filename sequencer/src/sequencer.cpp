@@ -430,6 +430,7 @@ bool Sequencer::Impl::prepare(Take& t) {
   drivers::TakeContext ctx;
   for (const ShotSpec& spec : t.request.protocol.shots) ctx.patterns.push_back(spec.pattern);
   ctx.leds = rig.leds();
+  ctx.board = t.request.protocol.board;
   for (drivers::Camera* camera : cameras) {
     Status st = camera->prepareTake(ctx);
     if (!st) {

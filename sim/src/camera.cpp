@@ -18,6 +18,8 @@
 #include <spdlog/spdlog.h>
 
 #include "faults.h"
+#include "polarig/sim/board.h"
+#include "polarig/sim/lens.h"
 #include "polarig/sim/scene.h"
 #include "random.h"
 #include "polarig/sim/devices.h"
@@ -78,6 +80,21 @@ class SimCamera final : public drivers::CameraBackend {
       return paramError(c.where + ".calibration", "bad_calibration",
                         c.where + ": a sim camera needs width, height, fx and fy");
     model_.calibration = cal;
+    // The renderer inverts the lens model per pixel: it must not fold over
+    // inside the frame (checked on the border, where distortion is largest).
+    const LensModel lens{cal.distortion};
+    for (int i = 0; i <= 32; ++i)
+      for (const auto& [px, py] : {std::pair{i * (cal.width - 1) / 32.0, 0.0},
+                                   std::pair{i * (cal.width - 1) / 32.0, cal.height - 1.0},
+                                   std::pair{0.0, i * (cal.height - 1) / 32.0},
+                                   std::pair{cal.width - 1.0, i * (cal.height - 1) / 32.0}}) {
+        double x = 0, y = 0;
+        if (!lens.undistort((px - cal.cx) / cal.fx, (py - cal.cy) / cal.fy, x, y))
+          return paramError(c.where + ".calibration.distortion", "bad_calibration",
+                            c.where + ": the lens distortion cannot be inverted at pixel (" +
+                                std::to_string(static_cast<int>(px)) + ", " +
+                                std::to_string(static_cast<int>(py)) + ") (the model folds over in the frame)");
+      }
     model_.pixel_format = "Mono16";
     auto get = [&](const char* key, double fallback, double& out) -> Status {
       auto r = number(c, key, fallback);
@@ -133,11 +150,12 @@ class SimCamera final : public drivers::CameraBackend {
     if (mode_ == RenderMode::Physical && !view_) {
       // The ray cast is static: once per camera, outside any timed burst.
       const TimeNs t0 = SteadyClock::instance().now();
-      view_ = std::make_shared<const CameraView>(
-          CameraView::build(HeadModel(world_->head()), model_.calibration));
+      head_ = std::make_shared<const HeadModel>(world_->head());
+      view_ = std::make_shared<const CameraView>(CameraView::build(*head_, model_.calibration));
+      const TimeNs spent = SteadyClock::instance().now() - t0;
+      counters_.add("raycast_us", static_cast<std::uint64_t>(spent / kMicrosecond));
       spdlog::debug("sim camera {}: ray cast {}x{} in {:.1f} ms, {} pixels on the head", id_,
-                    model_.calibration.width, model_.calibration.height,
-                    nsToMs(SteadyClock::instance().now() - t0), view_->size());
+                    model_.calibration.width, model_.calibration.height, nsToMs(spent), view_->size());
     }
     if (listener_ == 0)
       listener_ = world_->addTriggerListener([this](TimeNs t) { onTrigger(t); });
@@ -182,7 +200,13 @@ class SimCamera final : public drivers::CameraBackend {
   Status prepareTake(const drivers::TakeContext& ctx) override {
     if (faults_.disconnected()) return faults_.disconnectedError("prepare");
     if (mode_ != RenderMode::Physical || !view_) return {};
+    if (ctx.board) return prepareBoardTake(*ctx.board, static_cast<int>(ctx.patterns.size()));
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      board_.reset();  // the head is back on the stage
+    }
     // Precompute every pattern of the take, so a shot costs a blend and noise.
+    const TimeNs t0 = SteadyClock::instance().now();
     std::map<std::string, std::shared_ptr<const Shading>> fresh;
     for (const Pattern& p : ctx.patterns) {
       const std::string key = p.name();
@@ -194,8 +218,10 @@ class SimCamera final : public drivers::CameraBackend {
           continue;
         }
       }
-      fresh[key] = std::make_shared<const Shading>(shade(*view_, p, world_->leds(), world_->head()));
+      fresh[key] = std::make_shared<const Shading>(shade(*view_, p, world_->leds(), *head_));
     }
+    counters_.add("prepare_us_total",
+                  static_cast<std::uint64_t>((SteadyClock::instance().now() - t0) / kMicrosecond));
     std::lock_guard<std::mutex> g(cache_mutex_);
     cache_ = std::move(fresh);  // bounded: only the current take's patterns
     return {};
@@ -234,6 +260,7 @@ class SimCamera final : public drivers::CameraBackend {
 
   std::vector<drivers::Attachment> takeAttachments() override {
     if (mode_ != RenderMode::Physical || !view_ || faults_.disconnected()) return {};
+    if (auto board = currentBoard()) return boardTruth(*board);
     std::lock_guard<std::mutex> g(cache_mutex_);
     if (attachments_.empty()) {
       auto r = encodeTruth();
@@ -247,11 +274,93 @@ class SimCamera final : public drivers::CameraBackend {
   }
 
  private:
+  // A calibration take: the board replaces the head, one pose per pulse.
+  struct BoardTake {
+    std::shared_ptr<const BoardModel> model;
+    std::vector<BoardPose> poses;
+    std::vector<std::vector<float>> albedo;  // per pose, full frame (renderBoard)
+    std::uint64_t first_pulse = 0;           // World::pulses() when prepared
+  };
   struct Shot {
     std::uint64_t sequence = 0;
     TimeNs exposure_start = 0;
     bool corrupt = false;
+    std::shared_ptr<const BoardTake> board;  // set in a calibration take
+    int board_pose = -1;
   };
+  static constexpr std::size_t kBoardRecord = 4096;  // pulses recorded per take, at most
+
+  std::shared_ptr<const BoardTake> currentBoard() {
+    std::lock_guard<std::mutex> g(mutex_);
+    return board_;
+  }
+
+  // Renders every pose of the take's board once, before the timed burst.
+  Status prepareBoardTake(const BoardSpec& spec, int shots) {
+    const TimeNs t0 = SteadyClock::instance().now();
+    std::shared_ptr<const BoardModel> model;
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      if (board_model_ && board_model_->spec().squares_x == spec.squares_x &&
+          board_model_->spec().squares_y == spec.squares_y && board_model_->spec().square_m == spec.square_m &&
+          board_model_->spec().marker_m == spec.marker_m && board_model_->spec().dictionary == spec.dictionary)
+        model = board_model_;
+    }
+    if (!model) {
+      auto m = BoardModel::make(spec);
+      if (!m) return deviceError(id_, "bad_board", id_ + ": " + m.error().message);
+      model = std::make_shared<const BoardModel>(std::move(m).value());
+    }
+    auto take = std::make_shared<BoardTake>();
+    take->model = model;
+    take->poses = boardPoses(std::max(1, shots));
+    std::shared_ptr<const PixelCorners> corners;
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      corners = pixel_corners_;
+    }
+    if (!corners) corners = std::make_shared<const PixelCorners>(PixelCorners::build(model_.calibration));
+    for (const BoardPose& pose : take->poses)
+      take->albedo.push_back(renderBoard(*model, pose, model_.calibration, *corners, kBoardSupersample));
+    take->first_pulse = world_->pulses();
+    counters_.add("prepare_us_total",
+                  static_cast<std::uint64_t>((SteadyClock::instance().now() - t0) / kMicrosecond));
+    std::lock_guard<std::mutex> g(mutex_);
+    board_model_ = model;
+    pixel_corners_ = corners;
+    board_ = std::move(take);
+    board_pulses_.clear();
+    return {};
+  }
+
+  // Calibration-take truth: the camera's calibration and, per pulse this
+  // camera exposed, the board's pose (SESSION_FORMAT.md 1.1, sim/README.md).
+  std::vector<drivers::Attachment> boardTruth(const BoardTake& board) {
+    const BoardSpec& b = board.model->spec();
+    nlohmann::json poses = nlohmann::json::array();
+    for (std::size_t i = 0; i < board.poses.size(); ++i)
+      poses.push_back({{"index", i}, {"rotation", board.poses[i].rotation},
+                       {"translation", board.poses[i].translation}});
+    nlohmann::json pulses = nlohmann::json::array();
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      for (const auto& [t, pose] : board_pulses_) pulses.push_back({{"trigger_time_ns", t}, {"pose", pose}});
+    }
+    const nlohmann::json truth = {
+        {"format", "polarig.sim-board/1"},
+        {"board", {{"type", b.type}, {"squares_x", b.squares_x}, {"squares_y", b.squares_y},
+                   {"square_m", b.square_m}, {"marker_m", b.marker_m}, {"dictionary", b.dictionary},
+                   {"margin_m", 0.5 * b.square_m}, {"albedo_black", BoardModel::kBlack},
+                   {"albedo_white", BoardModel::kWhite}}},
+        {"frame", "X_rig = R X_board + t; board frame: origin at the board centre, +x along squares_x, "
+                  "+y up the print, +z out of the print; from OpenCV 4.6's ChArUco object points "
+                  "(origin top-left, y down, z into the print): X_board = diag(1, -1, -1) (X_opencv - "
+                  "(squares_x, squares_y) * square_m / 2)"},
+        {"poses", poses},
+        {"pulses", pulses}};
+    const std::string dir = "truth/" + id_ + "/";
+    return {{dir + "camera.json", cameraTruth().dump(2) + "\n"}, {dir + "board.json", truth.dump(2) + "\n"}};
+  }
 
   // On the firing thread: decide what becomes of this pulse.
   void onTrigger(TimeNs t) {
@@ -272,6 +381,14 @@ class SimCamera final : public drivers::CameraBackend {
     Shot s;
     s.sequence = sequence_++;
     s.exposure_start = t + model_.trigger_to_exposure_ns;
+    if (board_) {
+      // The simulated operator moves the board once per pulse, in pose order.
+      const std::uint64_t k = world_->pulses() - 1 - board_->first_pulse;
+      s.board = board_;
+      s.board_pose = static_cast<int>(k % board_->poses.size());
+      if (board_pulses_.size() < kBoardRecord) board_pulses_.emplace_back(t, s.board_pose);
+      else counters_.add("board_pulses_unrecorded");
+    }
     const TimeNs readout = faults_.consume("slow") ? model_.readout_ns * kSlowFactor : model_.readout_ns;
     busy_until_ = s.exposure_start + model_.exposure_ns + readout;
     TimeNs due = busy_until_;
@@ -352,10 +469,40 @@ class SimCamera final : public drivers::CameraBackend {
     }
     // Not prepared: shade now (costs time inside the burst, hence counted).
     counters_.add("shading_cache_misses");
-    auto sh = std::make_shared<const Shading>(shade(*view_, p, world_->leds(), world_->head()));
+    auto sh = std::make_shared<const Shading>(shade(*view_, p, world_->leds(), *head_));
     std::lock_guard<std::mutex> g(cache_mutex_);
     cache_[key] = sh;
     return sh;
+  }
+
+  // The matte board (no specular) under the light's blend of patterns:
+  // diffuse albedo (a + 2/3 b.n) with n the board's normal (README.md).
+  void renderBoardFrame(const Shot& s, const LightState& light, std::uint16_t* out) {
+    const float g = dn_per_radiance_;
+    const BoardPose& pose = s.board->poses[static_cast<std::size_t>(s.board_pose)];
+    const Vec3 n{pose.rotation[2], pose.rotation[5], pose.rotation[8]};
+    double k = 0;
+    for (const LightComponent& c : light.components) {
+      if (c.pattern.kind == Pattern::Kind::Dark || c.weight <= 0) continue;
+      double a = 1.0, bn = 0.0;
+      if (c.pattern.kind == Pattern::Kind::Gradient) {
+        a = 0.5;
+        bn = 0.5 * c.pattern.sign * n[static_cast<std::size_t>(c.pattern.axis)];
+      } else if (c.pattern.kind == Pattern::Kind::Point) {
+        const auto& leds = world_->leds();
+        if (c.pattern.led < 0 || static_cast<std::size_t>(c.pattern.led) >= leds.size()) continue;
+        const Vec3& w = leds[static_cast<std::size_t>(c.pattern.led)];
+        a = std::max(0.0, w[0] * n[0] + w[1] * n[1] + w[2] * n[2]) * world_->head().point_scale;
+      }
+      k += c.weight * (a + (2.0 / 3.0) * bn);
+    }
+    const float wd = g * static_cast<float>(k) * 0.5f;  // cross passes half the diffuse
+    const float base = g * static_cast<float>(ambient_);
+    const std::vector<float>& albedo = s.board->albedo[static_cast<std::size_t>(s.board_pose)];
+    const std::size_t n_px = albedo.size();
+    signal_.resize(n_px);
+    for (std::size_t i = 0; i < n_px; ++i) signal_[i] = base + wd * albedo[i];
+    addNoiseAndQuantize(out, n_px);
   }
 
   void renderPhysical(const Shot& s, std::uint16_t* out) {
@@ -363,6 +510,7 @@ class SimCamera final : public drivers::CameraBackend {
     const PolarizerState pol = world_->polarizerAt(s.exposure_start);
     if (!light.settled) counters_.add("frames_light_unsettled");
     if (!pol.in_position) counters_.add("frames_polarizer_moving");
+    if (s.board) return renderBoardFrame(s, light, out);
     const float f = static_cast<float>(pol.specular_fraction);
     const float g = dn_per_radiance_;
     const std::size_t n = static_cast<std::size_t>(model_.calibration.width) * model_.calibration.height;
@@ -437,6 +585,15 @@ class SimCamera final : public drivers::CameraBackend {
     }
   }
 
+  // The calibration this camera really renders with, in the calibration
+  // file's camera form (SESSION_FORMAT.md 1.1), for scoring a calibration.
+  nlohmann::json cameraTruth() const {
+    const auto& k = model_.calibration;
+    return {{"format", "polarig.sim-camera/1"}, {"id", id_}, {"width", k.width}, {"height", k.height},
+            {"intrinsics", {{"fx", k.fx}, {"fy", k.fy}, {"cx", k.cx}, {"cy", k.cy}}},
+            {"distortion", k.distortion}, {"rotation", k.rotation}, {"translation", k.translation}};
+  }
+
   // The ground truth files of SESSION_FORMAT.md, full frame.
   Result<std::vector<drivers::Attachment>> encodeTruth() const {
     enableOpenExr();
@@ -445,11 +602,19 @@ class SimCamera final : public drivers::CameraBackend {
     cv::Mat albedo(v.height, v.width, CV_32FC1, cv::Scalar::all(0));
     cv::Mat specular(v.height, v.width, CV_32FC1, cv::Scalar::all(0));
     cv::Mat mask(v.height, v.width, CV_8UC1, cv::Scalar::all(0));
+    cv::Mat position(v.height, v.width, CV_32FC3, cv::Scalar::all(0));
+    cv::Mat depth(v.height, v.width, CV_32FC1, cv::Scalar::all(0));
+    const auto& cal = model_.calibration;
+    const auto& R = cal.rotation;
     for (std::size_t i = 0; i < v.size(); ++i) {
       const int y = static_cast<int>(v.pixel[i] / static_cast<std::uint32_t>(v.width));
       const int x = static_cast<int>(v.pixel[i] % static_cast<std::uint32_t>(v.width));
       // OpenCV stores channels as B, G, R: put z, y, x so the file's R = x.
       normal.at<cv::Vec3f>(y, x) = cv::Vec3f(v.nz[i], v.ny[i], v.nx[i]);
+      position.at<cv::Vec3f>(y, x) = cv::Vec3f(v.pz[i], v.py[i], v.px[i]);
+      // Depth: camera z of the point, X_cam = R X_rig + t.
+      depth.at<float>(y, x) = static_cast<float>(R[6] * v.px[i] + R[7] * v.py[i] + R[8] * v.pz[i] +
+                                                 cal.translation[2]);
       albedo.at<float>(y, x) = v.albedo[i];
       specular.at<float>(y, x) = v.specular[i];
       mask.at<std::uint8_t>(y, x) = 255;
@@ -458,7 +623,8 @@ class SimCamera final : public drivers::CameraBackend {
     const std::string dir = "truth/" + id_ + "/";
     std::vector<drivers::Attachment> out;
     const std::pair<const char*, const cv::Mat*> exrs[] = {
-        {"normal.exr", &normal}, {"albedo_diffuse.exr", &albedo}, {"albedo_specular.exr", &specular}};
+        {"normal.exr", &normal}, {"albedo_diffuse.exr", &albedo}, {"albedo_specular.exr", &specular},
+        {"position.exr", &position}, {"depth.exr", &depth}};
     for (const auto& [name, mat] : exrs) {
       auto bytes = encode(".exr", *mat, exr);
       if (!bytes) return std::move(bytes).error();
@@ -467,6 +633,7 @@ class SimCamera final : public drivers::CameraBackend {
     auto png = encode(".png", mask, {});
     if (!png) return std::move(png).error();
     out.push_back({dir + "mask.png", std::move(png.value())});
+    out.push_back({dir + "camera.json", cameraTruth().dump(2) + "\n"});
     return out;
   }
 
@@ -483,6 +650,8 @@ class SimCamera final : public drivers::CameraBackend {
   drivers::Counters counters_;
   FaultSet faults_;
 
+  static constexpr int kBoardSupersample = 4;  // rays per pixel side where the print changes
+  std::shared_ptr<const HeadModel> head_;   // set in open() with view_, then immutable
   std::shared_ptr<const CameraView> view_;  // set in open(), then immutable
   int listener_ = 0;
 
@@ -498,6 +667,10 @@ class SimCamera final : public drivers::CameraBackend {
   std::uint64_t sequence_ = 0;
   std::uint64_t generation_ = 0;
   std::multimap<TimeNs, Shot> pending_;  // by delivery time
+  std::shared_ptr<const BoardTake> board_;         // a calibration take is prepared
+  std::shared_ptr<const BoardModel> board_model_;  // kept for the next calibration take
+  std::shared_ptr<const PixelCorners> pixel_corners_;  // the lens inverted, kept likewise
+  std::vector<std::pair<TimeNs, int>> board_pulses_;  // (trigger time, pose), this take
   drivers::FrameSink sink_;
   std::shared_ptr<drivers::BufferPool> pool_;
   std::thread thread_;

@@ -2,6 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <stdexcept>
+#include <string>
 
 namespace polarig::sim {
 namespace {
@@ -30,6 +32,15 @@ World::World(Clock& clock, std::vector<Vec3> leds, const nlohmann::json& options
     : clock_(clock), leds_(std::move(leds)) {
   if (options.is_object() && options.contains("head")) {
     const auto& h = options.at("head");
+    if (h.contains("shape")) {
+      const std::string shape = h.at("shape").get<std::string>();
+      if (shape == "face") head_.shape = HeadShape::Face;
+      else if (shape == "ellipsoid") head_.shape = HeadShape::Ellipsoid;
+      else throw std::invalid_argument("sim.head.shape must be \"face\" or \"ellipsoid\" (is \"" + shape + "\")");
+    }
+    head_.supersample = h.value("supersample", head_.supersample);
+    if (head_.supersample < 0 || head_.supersample > 8)
+      throw std::invalid_argument("sim.head.supersample must be 0..8");
     if (h.contains("semi_axes")) head_.semi_axes = h.at("semi_axes").get<Vec3>();
     head_.bump_deg = h.value("bump_deg", head_.bump_deg);
     head_.specular_exponent = h.value("specular_exponent", head_.specular_exponent);
@@ -138,6 +149,7 @@ void World::removeTriggerListener(int token) {
 
 void World::broadcastTrigger(TimeNs t) {
   std::lock_guard<std::mutex> g(bus_mutex_);
+  ++pulses_;
   for (auto& [token, l] : listeners_) l(t);
 }
 

@@ -84,8 +84,14 @@ TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
   EXPECT_EQ(img.rows, m.at("cameras")[0].at("height").get<int>());
 
   for (const char* cam : {"cam0", "cam1"})
-    for (const char* f : {"normal.exr", "albedo_diffuse.exr", "albedo_specular.exr", "mask.png"})
+    for (const char* f : {"normal.exr", "albedo_diffuse.exr", "albedo_specular.exr", "mask.png",
+                          "position.exr", "depth.exr", "camera.json"})
       EXPECT_TRUE(fs::exists(take_dir / "truth" / cam / f)) << cam << "/" << f;
+  // The embedded rig's lenses distort; take.json carries the coefficients.
+  for (const auto& cam : m.at("cameras")) {
+    ASSERT_TRUE(cam.contains("distortion")) << cam.dump();
+    EXPECT_EQ(cam.at("distortion").size(), 5u);
+  }
 
   // 15 shot.completed events for this take, each naming absolute files.
   int shots = 0;
@@ -409,6 +415,46 @@ TEST_F(CaptureTest, DevicesListAndManualControl) {
   const json r = waitTake(c, c.ok("capture.start", {{"expression", "a"}}).at("take_id"));
   const json m = readJson(fs::path(r.at("path").get<std::string>()) / "take.json");
   EXPECT_EQ(m.at("shots")[0].at("polarization"), "parallel");
+}
+
+}  // namespace
+}  // namespace polarig::simtest
+
+namespace polarig::simtest {
+namespace {
+
+// A calibration take on the embedded rig: the board is recorded in take.json,
+// every camera's truth says which board pose each of its pulses showed, and
+// with no re-shoot shot k shows pose k.
+TEST_F(CaptureTest, CharucoCalibrationTakeRecordsTheBoardAndItsPoses) {
+  Conn c(daemon_->socket());
+  c.ok("session.open", {{"subject", "board"}, {"operator", "test"}});
+  const json started = c.ok("capture.start", {{"expression", "calib"}, {"protocol", "charuco-calibration"}});
+  const json done = c.ok("capture.wait", {{"take_id", started.at("take_id")}, {"timeout_s", 60}}, 65000);
+  ASSERT_EQ(done.at("status"), "complete") << done.dump();
+  const fs::path take = done.at("path").get<std::string>();
+  const json m = readJson(take / "take.json");
+  ASSERT_TRUE(m.contains("board")) << m.dump();
+  EXPECT_EQ(m.at("board").at("type"), "charuco");
+  EXPECT_EQ(m.at("board").at("squares_y").get<int>() % 2, 1);
+  ASSERT_EQ(m.at("shots").size(), 20u);
+  for (const char* cam : {"cam0", "cam1"}) {
+    const json truth = readJson(take / "truth" / cam / "board.json");
+    ASSERT_EQ(truth.at("pulses").size(), 20u) << cam;
+    ASSERT_EQ(truth.at("poses").size(), 20u) << cam;
+    for (const auto& shot : m.at("shots")) {
+      const auto t = shot.at("trigger_time_ns").get<std::int64_t>();
+      bool found = false;
+      for (const auto& p : truth.at("pulses"))
+        if (p.at("trigger_time_ns").get<std::int64_t>() == t) {
+          EXPECT_EQ(p.at("pose").get<int>(), shot.at("index").get<int>()) << cam;
+          found = true;
+        }
+      EXPECT_TRUE(found) << cam << " has no pulse at shot " << shot.at("index");
+    }
+    EXPECT_TRUE(fs::exists(take / "truth" / cam / "camera.json"));
+    EXPECT_FALSE(fs::exists(take / "truth" / cam / "normal.exr")) << "no head in a calibration take";
+  }
 }
 
 }  // namespace

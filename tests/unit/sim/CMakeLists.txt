@@ -1,12 +1,12 @@
 # Unit tests of the sim module (fast: a few seconds in all).
-set(_sim_test_libs polarig_sim polarig_drivers polarig_common opencv_core opencv_imgcodecs
+set(_sim_test_libs polarig_sim polarig_drivers polarig_common opencv_core opencv_imgcodecs opencv_imgproc opencv_calib3d opencv_aruco
   Eigen3::Eigen)
 find_package(OpenEXR CONFIG QUIET)
 if(OpenEXR_FOUND)
   list(APPEND _sim_test_libs OpenEXR::OpenEXR)
 endif()
 polarig_add_test(polarig_sim_tests
-  SOURCES test_world.cpp test_scene.cpp test_camera.cpp test_faults.cpp
+  SOURCES test_world.cpp test_scene.cpp test_camera.cpp test_faults.cpp test_board.cpp
   LIBS ${_sim_test_libs})
 target_include_directories(polarig_sim_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_include_directories(polarig_sim_tests SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})

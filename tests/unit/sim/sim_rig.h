@@ -12,6 +12,7 @@
 #include <thread>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -142,8 +143,12 @@ class SimRig {
     return m.trigger_to_exposure_ns + m.exposure_ns + m.readout_ns;
   }
 
-  void startAll(const std::vector<Pattern>& patterns = {}) {
-    drivers::TakeContext ctx{patterns, leds};
+  void startAll(const std::vector<Pattern>& patterns = {},
+                std::optional<BoardSpec> board = std::nullopt) {
+    drivers::TakeContext ctx;
+    ctx.patterns = patterns;
+    ctx.leds = leds;
+    ctx.board = std::move(board);
     for (auto& c : cameras_) {
       ASSERT_TRUE(c->prepareTake(ctx).ok());
       ASSERT_TRUE(c->start([this](drivers::Frame&& f) {

@@ -194,7 +194,7 @@ TEST(SimCamera, TruthFilesReadBackWithRedAsX) {
   SimRig r;
   ASSERT_TRUE(r.build_error.empty()) << r.build_error;
   const auto files = r.cam().takeAttachments();
-  ASSERT_EQ(files.size(), 4u);
+  ASSERT_EQ(files.size(), 7u);  // normal, albedo x 2, mask, position, depth, camera.json
   const auto t = test::loadTruth(files, "cam0");
   ASSERT_EQ(t.normal.type(), CV_32FC3);
   ASSERT_EQ(t.albedo.type(), CV_32FC1);

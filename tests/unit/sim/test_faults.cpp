@@ -114,7 +114,10 @@ TEST(SimFaults, CameraDisconnectAndReconnect) {
   r.startAll({Pattern::full()});
   ASSERT_TRUE(r.cam().injectFault("disconnect", 1).ok());
   EXPECT_EQ(fireExpectingNothing(r), 0u);
-  Status st = r.cam().prepareTake({{Pattern::full()}, r.leds});
+  drivers::TakeContext ctx;
+  ctx.patterns = {Pattern::full()};
+  ctx.leds = r.leds;
+  Status st = r.cam().prepareTake(ctx);
   ASSERT_FALSE(st.ok());
   EXPECT_EQ(st.error().reason, "disconnected");
   EXPECT_EQ(r.cam().state(), drivers::DeviceState::Disconnected);

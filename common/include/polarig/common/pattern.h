@@ -56,10 +56,21 @@ struct ShotSpec {
   std::string fileStem(int index) const;
 };
 
+// The calibration target a protocol's shots show (SESSION_FORMAT.md 1.1,
+// take.json "board"): a ChArUco board, its sizes in metres, the ArUco
+// dictionary by OpenCV's name (e.g. "DICT_5X5_100").
+struct BoardSpec {
+  std::string type = "charuco";
+  int squares_x = 0, squares_y = 0;
+  double square_m = 0, marker_m = 0;
+  std::string dictionary;
+};
+
 struct CaptureProtocol {
   std::string name;
   std::string description;
   std::vector<ShotSpec> shots;
+  std::optional<BoardSpec> board;  // calibration protocols: one board pose per shot
 };
 
 }  // namespace polarig

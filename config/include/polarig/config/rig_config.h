@@ -71,7 +71,7 @@ RigConfig parseRig(const std::string& text, const std::string& source,
                    const std::filesystem::path& base_dir);
 // One protocol JSON document. `led_count` bounds point:N.
 CaptureProtocol parseProtocol(const nlohmann::json& j, const std::string& source, int led_count);
-// The three shipped protocols (config/protocols/*.json, compiled in).
+// The shipped protocols (config/protocols/*.json, compiled in).
 std::map<std::string, CaptureProtocol> shippedProtocols(int led_count);
 
 // Deterministic, near-uniform LED directions on the sphere (Fibonacci lattice).

@@ -6,6 +6,7 @@
 #include <array>
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -15,12 +16,14 @@
 
 namespace polarig::drivers {
 
-// Intrinsics and extrinsics, from the rig config. Extrinsics map rig to camera
-// frame: X_cam = R * X_rig + t (OpenCV camera convention).
+// Intrinsics, lens distortion and extrinsics, from the rig config. Extrinsics
+// map rig to camera frame: X_cam = R * X_rig + t (OpenCV camera convention).
 struct CameraCalibration {
   int width = 0;
   int height = 0;
   double fx = 0, fy = 0, cx = 0, cy = 0;
+  // OpenCV's model and order: k1, k2, p1, p2, k3 (all 0: no distortion).
+  std::array<double, 5> distortion{0, 0, 0, 0, 0};
   std::array<double, 9> rotation{1, 0, 0, 0, 1, 0, 0, 0, 1};  // row-major
   std::array<double, 3> translation{0, 0, 0};
 };
@@ -67,6 +70,9 @@ using FrameSink = std::function<void(Frame&&)>;
 struct TakeContext {
   std::vector<Pattern> patterns;
   std::vector<Vec3> leds;
+  // A calibration take's board (the protocol's); a simulated camera then
+  // renders the board through its pose list instead of the head.
+  std::optional<BoardSpec> board;
 };
 
 // A file a back end wants stored with the take (a sim camera's ground truth).

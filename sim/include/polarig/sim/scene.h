@@ -5,6 +5,7 @@
 #pragma once
 
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "polarig/common/pattern.h"
@@ -20,29 +21,54 @@ struct SurfaceSample {
   double specular = 0.1; // specular albedo ks, in [0.05, 0.2]
 };
 
-// The head: an ellipsoid with procedural bumps, albedo blotches and freckles.
+// Fine relief added on top of the head's shape (the hook for skin-scale
+// detail modules): a height field along the normal, given by its gradient in
+// the rig frame (metres per metre). It tilts the normals (bump mapping); it
+// does not move the surface, so it must stay well below a pixel in height.
+class SurfaceDetail {
+ public:
+  virtual ~SurfaceDetail() = default;
+  virtual Vec3 heightGradient(const Vec3& point) const = 0;
+};
+
+// The head: a macro shape (HeadShape) with procedural bumps and material.
+// The surface is what every caller needs: where a ray meets it (intersect),
+// what is there (sample: normal, albedo, specular), the shape's own normal
+// without detail (shapeNormal), and whether the way out toward a distant
+// light is blocked by the head itself (occluded).
 class HeadModel {
  public:
-  explicit HeadModel(const HeadParams& params);
+  explicit HeadModel(const HeadParams& params, std::shared_ptr<const SurfaceDetail> detail = nullptr);
   const HeadParams& params() const { return params_; }
   // Nearest hit of the ray origin + s * dir (s > 0); false on a miss.
   bool intersect(const Vec3& origin, const Vec3& dir, Vec3& hit) const;
   SurfaceSample sample(const Vec3& point) const;
+  Vec3 shapeNormal(const Vec3& point) const;
+  // True when the ray from the surface point `point` toward unit `dir` meets
+  // the head again (a cast shadow). The ellipsoid is convex: never.
+  bool occluded(const Vec3& point, const Vec3& dir) const;
+  // Rays per pixel side for the texture (HeadParams::supersample resolved).
+  int supersample() const;
 
  private:
   struct Wave {
     double kx, ky, kz, phase, amplitude;
   };
+  double faceField(const Vec3& p) const;  // < 0 inside the face shape
+  double albedoAt(const Vec3& p) const;
   HeadParams params_;
+  std::shared_ptr<const SurfaceDetail> detail_;
   std::vector<Wave> bumps_, albedo_waves_, specular_waves_;
 };
 
 // Per-pixel geometry of one camera, for the pixels that see the head
-// (structure of arrays, `pixel[i]` the row-major pixel index of entry i).
+// (structure of arrays, `pixel[i]` the row-major pixel index of entry i). Each
+// pixel centre's ray goes through the calibration's lens distortion.
 struct CameraView {
   int width = 0;
   int height = 0;
   std::vector<std::uint32_t> pixel;
+  std::vector<float> px, py, pz;  // the surface point seen, rig frame, metres
   std::vector<float> nx, ny, nz;  // true normal, rig frame
   std::vector<float> vx, vy, vz;  // unit vector from the surface toward the camera
   std::vector<float> albedo, specular;
@@ -58,6 +84,9 @@ struct Shading {
   std::vector<float> specular;
 };
 
+// `head` is needed for point LEDs (cast shadows of a non-convex shape).
+Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<Vec3>& leds,
+              const HeadModel& head);
 Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<Vec3>& leds,
               const HeadParams& head);
 

@@ -6,6 +6,7 @@
 // Thread-safety: thread-safe (one mutex for the history, one for the bus).
 #pragma once
 
+#include <atomic>
 #include <cstddef>
 #include <cstdint>
 #include <deque>
@@ -21,9 +22,14 @@
 
 namespace polarig::sim {
 
+// The head's macro shape: the plain ellipsoid, or a face on it (README.md).
+enum class HeadShape { Ellipsoid, Face };
+
 // The procedural head and its material (options "head": {...}, see README.md).
 struct HeadParams {
+  HeadShape shape = HeadShape::Ellipsoid;
   Vec3 semi_axes{0.075, 0.10, 0.09};  // ellipsoid at the origin, metres (x, y, z)
+  int supersample = 0;                // n x n rays per pixel for the texture; 0: 1 ellipsoid, 3 face
   double bump_deg = 3.0;              // RMS tilt of the surface detail
   double specular_exponent = 40.0;    // Phong lobe exponent m
   double point_scale = 1.0;           // k: a point:N LED's intensity vs the full sphere
@@ -57,7 +63,8 @@ class World {
   static constexpr std::size_t kHistory = 64;  // changes kept per device role
 
   // `options` is the rig config's "sim" object; unknown keys are ignored,
-  // wrongly typed ones throw (config loading, caught in main).
+  // wrongly typed ones throw (config loading, caught in main), as does an
+  // unknown head.shape (std::invalid_argument).
   World(Clock& clock, std::vector<Vec3> leds, const nlohmann::json& options = {});
 
   Clock& clock() const { return clock_; }
@@ -79,6 +86,9 @@ class World {
   int addTriggerListener(TriggerListener listener);
   void removeTriggerListener(int token);
   void broadcastTrigger(TimeNs t);
+  // Pulses broadcast so far (a listener sees its own pulse counted). The sim
+  // board moves once per pulse during a calibration take.
+  std::uint64_t pulses() const { return pulses_.load(); }
 
  private:
   struct LightEvent {
@@ -107,6 +117,7 @@ class World {
   std::deque<MoveEvent> moves_;
 
   std::mutex bus_mutex_;
+  std::atomic<std::uint64_t> pulses_{0};
   std::map<int, TriggerListener> listeners_;
   int next_token_ = 1;
 };
