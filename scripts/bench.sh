@@ -11,3 +11,6 @@ build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
 echo
 echo "== polarigd under 64 clients"
 build/release/bin/load_bench --takes "${LOAD_TAKES:-10}"
+echo
+echo "== sim rendering, ellipsoid vs face"
+build/release/bin/sim_render_bench --rounds "${SIM_ROUNDS:-3}" --frames "${SIM_FRAMES:-30}"

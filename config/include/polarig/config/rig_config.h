@@ -100,6 +100,7 @@ CaptureProtocol parseProtocol(const nlohmann::json& j, const std::string& source
 // The shipped protocols (config/protocols/*.json, compiled in) that this rig
 // can light; one it cannot (e.g. lambertian-3 on a rig of two LEDs) is left out.
 std::map<std::string, CaptureProtocol> shippedProtocols(const std::vector<Vec3>& leds);
+// The same for a rig whose LEDs are the Fibonacci sphere of `led_count`.
 std::map<std::string, CaptureProtocol> shippedProtocols(int led_count);
 
 // Deterministic, near-uniform LED directions on the sphere (Fibonacci lattice).
