@@ -24,7 +24,7 @@ find_package(Threads REQUIRED)
 find_package(PkgConfig REQUIRED)
 find_package(nlohmann_json 3 CONFIG REQUIRED)
 find_package(spdlog CONFIG REQUIRED)
-find_package(OpenCV 4 REQUIRED COMPONENTS core imgcodecs imgproc)
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgcodecs imgproc calib3d aruco)
 find_package(Eigen3 3.3 NO_MODULE REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 

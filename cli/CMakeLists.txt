@@ -14,7 +14,7 @@ target_include_directories(polarig_cli PUBLIC include PRIVATE src)
 # without linking its compiled parts, so the CLI builds whatever state the
 # rest of common is in.
 target_include_directories(polarig_cli PRIVATE $<TARGET_PROPERTY:polarig_common,INTERFACE_INCLUDE_DIRECTORIES>)
-target_link_libraries(polarig_cli PUBLIC polarig_client PRIVATE polarig_reconstruction CLI11::CLI11 polarig_warnings)
+target_link_libraries(polarig_cli PUBLIC polarig_client PRIVATE polarig_reconstruction polarig_geometry CLI11::CLI11 polarig_warnings)
 
 add_executable(polarig src/main.cpp)
 target_link_libraries(polarig PRIVATE polarig_cli polarig_warnings)

@@ -4,7 +4,7 @@ add_library(polarig_daemon STATIC src/capture_service.cpp src/hardware.cpp src/m
 target_include_directories(polarig_daemon PUBLIC src)
 target_compile_definitions(polarig_daemon PUBLIC POLARIG_VERSION="${PROJECT_VERSION}")
 target_link_libraries(polarig_daemon PUBLIC polarig_config polarig_sequencer polarig_storage
-  polarig_protocol polarig_sim polarig_sim_stage polarig_drivers polarig_reconstruction spdlog::spdlog PRIVATE polarig_warnings)
+  polarig_protocol polarig_sim polarig_sim_stage polarig_drivers polarig_reconstruction polarig_geometry spdlog::spdlog PRIVATE polarig_warnings)
 
 # Every hardware back end this build has (drivers/<name>/, each present only
 # when its library was found).

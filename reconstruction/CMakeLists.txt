@@ -4,13 +4,15 @@
 add_library(polarig_reconstruction STATIC
   src/plan.cpp
   src/recon_camera.cpp
-  src/take_io.cpp)
+  src/take_io.cpp
+  src/undistort.cpp)
 target_include_directories(polarig_reconstruction PUBLIC include ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(polarig_reconstruction
   PUBLIC polarig_common nlohmann_json::nlohmann_json opencv_core
-  PRIVATE opencv_imgcodecs opencv_imgproc Eigen3::Eigen Threads::Threads polarig_warnings)
+  PRIVATE opencv_imgcodecs opencv_imgproc opencv_calib3d Eigen3::Eigen Threads::Threads polarig_warnings)
 # The per-pixel loops: at -O2 g++ 12 only vectorises loops whose trip count
 # is a known multiple of the vector width (the "very cheap" cost model);
 # -O3 lets it vectorise our row chunks, and -fno-math-errno lets sqrt become
 # one instruction instead of a call that sets errno.
 set_source_files_properties(src/recon_camera.cpp PROPERTIES COMPILE_OPTIONS "-O3;-fno-math-errno")
+add_subdirectory(geometry)

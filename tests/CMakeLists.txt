@@ -14,7 +14,7 @@ function(polarig_add_test name)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT 240)
 endfunction()
 
-foreach(module common drivers sim sequencer storage reconstruction protocol config daemon cli
+foreach(module common drivers sim sequencer storage reconstruction geometry protocol config daemon cli
     aravis v4l2 modbus gpio ftdi)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/unit/${module}/CMakeLists.txt)
     add_subdirectory(unit/${module})

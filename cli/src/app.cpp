@@ -15,6 +15,8 @@
 #include "context.h"
 #include "polarig/cli/format.h"
 #include "polarig/common/socket_path.h"
+#include "polarig/geometry/calibration.h"
+#include "polarig/geometry/geometry.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::cli {
@@ -485,7 +487,8 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   // reconstruct: offline, no daemon (SESSION_FORMAT.md "Reconstruction outputs").
   std::string recon_dir, recon_camera;
   int recon_threads = 2;
-  auto* recon = app.add_subcommand("reconstruct", "normal and albedo maps of a take on disk (no daemon)");
+  auto* recon = app.add_subcommand(
+      "reconstruct", "normal and albedo maps of a take on disk, and its geometry when calibrated (no daemon)");
   recon->add_option("TAKE_DIR", recon_dir, "the take directory (holds take.json)")->required();
   auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
   recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
@@ -499,6 +502,14 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   recon->add_option("--specular-sigma", recon_sigma_s, "Gaussian filter of the specular normals, pixels (0: off)")
       ->check(CLI::Range(0.0, 20.0))
       ->capture_default_str();
+  bool recon_no_geometry = false, recon_geometry_only = false;
+  const geometry::GeometryOptions geometry_defaults;
+  double recon_lambda = geometry_defaults.refine.lambda;
+  recon->add_flag("--no-geometry", recon_no_geometry, "maps only: no stereo, refinement or mesh");
+  recon->add_flag("--geometry-only", recon_geometry_only, "geometry from the maps already in recon/ (no maps)");
+  recon->add_option("--lambda", recon_lambda, "refinement: weight of the stereo positions against the normals")
+      ->check(CLI::Range(1e-6, 1.0))
+      ->capture_default_str();
   recon->callback([&, recon_cam_opt] {
     action = [&, recon_cam_opt](Context& ctx) {
       reconstruction::ReconOptions o;
@@ -506,17 +517,51 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       o.threads = recon_threads;
       o.diffuse_normal_sigma_px = recon_sigma_d;
       o.specular_normal_sigma_px = recon_sigma_s;
-      auto r = reconstruction::reconstructTake(recon_dir, o);
-      if (!r) {
-        // One line naming the file or shot; bad input is exit status 2.
-        ctx.err() << "polarig: reconstruct: " << r.error().message << "\n";
+      // Geometry when take.json has two calibrated cameras (SESSION_FORMAT.md
+      // 1.1); decided before the maps so a bad manifest writes nothing.
+      std::optional<std::string> geometry_skipped;
+      if (recon_no_geometry) {
+        geometry_skipped = "--no-geometry";
+      } else if (recon_cam_opt->count() && !recon_geometry_only) {
+        geometry_skipped = "--camera: one camera's maps";
+      } else {
+        auto why = geometry::geometrySkipReason(recon_dir);
+        if (!why) {
+          ctx.err() << "polarig: reconstruct: " << why.error().message << "\n";
+          return kExitUsage;
+        }
+        geometry_skipped = why.value();
+      }
+      json result = json::object();
+      if (!recon_geometry_only) {
+        auto r = reconstruction::reconstructTake(recon_dir, o);
+        if (!r) {
+          // One line naming the file or shot; bad input is exit status 2.
+          ctx.err() << "polarig: reconstruct: " << r.error().message << "\n";
+          return kExitUsage;
+        }
+        result = {{"outputs", r.value().outputs}, {"metrics", r.value().metrics}, {"seconds", r.value().seconds}};
+      } else if (geometry_skipped) {
+        ctx.err() << "polarig: reconstruct: no geometry: " << *geometry_skipped << "\n";
         return kExitUsage;
       }
-      const json result = {{"outputs", r.value().outputs}, {"metrics", r.value().metrics},
-                           {"seconds", r.value().seconds}};
+      if (geometry_skipped) {
+        result["geometry"] = {{"skipped", *geometry_skipped}};
+      } else {
+        geometry::GeometryOptions g;
+        g.threads = recon_threads;
+        g.refine.lambda = recon_lambda;
+        auto gr = geometry::reconstructGeometry(recon_dir, g);
+        if (!gr) {
+          ctx.err() << "polarig: reconstruct: geometry: " << gr.error().message << "\n";
+          return kExitUsage;
+        }
+        result["geometry"] = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
+      }
       ctx.print(result, [](const json& j) {
         std::ostringstream os;
-        for (const auto& [cam, dirs] : j.at("outputs").items()) {
+        const json maps = j.value("outputs", json::object());
+        for (const auto& [cam, dirs] : maps.items()) {
           const json& m = j.at("metrics").at("cameras").at(cam);
           os << cam << ": " << dirs.value("dir", "") << "\n";
           char line[200];
@@ -528,13 +573,86 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
           if (motion.is_number()) os << ", motion " << motion.get<double>();
           os << "\n";
         }
-        if (j.at("metrics").value("retake_advised", false)) {
+        if (j.contains("metrics") && j.at("metrics").value("retake_advised", false)) {
           os << "retake advised:";
           for (const auto& reason : j.at("metrics").at("reasons")) os << " " << reason.get<std::string>() << ";";
           os << "\n";
         }
+        const json& g = j.at("geometry");
+        if (g.contains("skipped")) os << "geometry: skipped (" << g.value("skipped", "") << ")\n";
+        const json meshes = g.value("outputs", json::object());
+        for (const auto& [cam, gout] : meshes.items()) {
+          const json& m = g.at("metrics").at(cam);
+          char line[160];
+          std::snprintf(line, sizeof line, "  coverage %.1f %%, %zu vertices, %zu triangles, %.2f s\n",
+                        100 * m.value("coverage", 0.0), m.at("mesh").value("vertices", std::size_t{0}),
+                        m.at("mesh").value("faces", std::size_t{0}), g.value("seconds", 0.0));
+          os << "geometry " << cam << " (with " << m.at("pair").at(1).get<std::string>() << "): mesh "
+             << gout.value("mesh", "") << "\n" << line;
+        }
         char t[64];
-        std::snprintf(t, sizeof t, "done in %.2f s\n", j.value("seconds", 0.0));
+        std::snprintf(t, sizeof t, "done in %.2f s\n", j.value("seconds", 0.0) + g.value("seconds", 0.0));
+        os << t;
+        return os.str();
+      });
+      return kExitOk;
+    };
+  });
+
+  // calibrate: offline, no daemon (SESSION_FORMAT.md "Calibration").
+  std::string cal_dir, cal_board, cal_out;
+  int cal_reference = 0, cal_threads = 2;
+  auto* cal = app.add_subcommand("calibrate", "camera intrinsics, distortion and rig poses from a ChArUco take (no daemon)");
+  cal->add_option("TAKE_DIR", cal_dir, "the calibration take's directory (holds take.json)")->required();
+  auto* cal_board_opt = cal->add_option(
+      "--board", cal_board, "the board, overriding take.json: SXxSY:SQUARE_M:MARKER_M:DICT (7x5:0.04:0.03:DICT_5X5_100) or JSON");
+  cal->add_option("--reference-shot", cal_reference, "the shot whose board pose fixes the rig frame (default 0)")
+      ->check(CLI::NonNegativeNumber);
+  auto* cal_out_opt = cal->add_option("--out", cal_out, "the calibration file to write (default TAKE_DIR/calibration.json)");
+  cal->add_option("--threads", cal_threads, "threads for corner detection (default 2)")->check(CLI::PositiveNumber);
+  cal->callback([&, cal_board_opt, cal_out_opt] {
+    action = [&, cal_board_opt, cal_out_opt](Context& ctx) {
+      geometry::CalibrateOptions o;
+      if (cal_board_opt->count()) {
+        auto b = geometry::parseBoardSpec(cal_board);
+        if (!b) {
+          ctx.err() << "polarig: calibrate: " << b.error().message << "\n";
+          return kExitUsage;
+        }
+        o.board = b.value();
+      }
+      if (cal_out_opt->count()) o.out = cal_out;
+      o.reference_shot = cal_reference;
+      o.threads = cal_threads;
+      auto r = geometry::calibrateTake(cal_dir, o);
+      if (!r) {
+        // One line naming the shot, camera or file; bad input is exit status 2.
+        ctx.err() << "polarig: calibrate: " << r.error().message << "\n";
+        return kExitUsage;
+      }
+      json cams = json::array();
+      for (const auto& c : r->solution.cameras)
+        cams.push_back({{"id", c.model.id}, {"rms_px", c.rms_px}, {"views", c.views}, {"corners", c.corners},
+                        {"fx", c.model.fx}, {"fy", c.model.fy}, {"cx", c.model.cx}, {"cy", c.model.cy},
+                        {"centre_m", {c.model.centre()[0], c.model.centre()[1], c.model.centre()[2]}}});
+      const json result = {{"file", r->file.string()}, {"id", r->calibration.value("id", "")},
+                           {"rms_px", r->solution.rms_px}, {"cameras", cams}, {"seconds", r->seconds}};
+      ctx.print(result, [](const json& j) {
+        std::ostringstream os;
+        for (const json& c : j.at("cameras")) {
+          char line[256];
+          const json& p = c.at("centre_m");
+          std::snprintf(line, sizeof line,
+                        "%s: RMS reprojection %.3f px (%d views, %d corners); f %.1f %.1f px, c %.1f %.1f px, "
+                        "centre (%.4f, %.4f, %.4f) m\n",
+                        c.value("id", "").c_str(), c.value("rms_px", 0.0), c.value("views", 0), c.value("corners", 0),
+                        c.value("fx", 0.0), c.value("fy", 0.0), c.value("cx", 0.0), c.value("cy", 0.0),
+                        p[0].get<double>(), p[1].get<double>(), p[2].get<double>());
+          os << line;
+        }
+        char t[512];
+        std::snprintf(t, sizeof t, "wrote %s (%s) in %.2f s\n", j.value("file", "").c_str(), j.value("id", "").c_str(),
+                      j.value("seconds", 0.0));
         os << t;
         return os.str();
       });

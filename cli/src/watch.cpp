@@ -283,6 +283,14 @@ int runCaptureStartWait(Context& ctx, const json& start_params, double wait_time
       if (secs.is_number()) std::snprintf(took, sizeof took, "%.1f", secs.get<double>());
       ctx.err() << "polarig: reconstructed in " << took << " s: maps in " << stringField(outcome, "path")
                 << "/recon/\n";
+      const json geometry = ev.params.value("geometry", json());
+      if (geometry.is_object()) {
+        const json meshes = geometry.value("outputs", json::object());
+        for (const auto& [cam, mesh] : meshes.items())
+          ctx.err() << "polarig: mesh of " << cam << ": " << stringField(mesh, "mesh") << "\n";
+        if (geometry.contains("error"))
+          ctx.err() << "polarig: geometry failed: " << stringField(geometry, "error") << "\n";
+      }
     } else if (type == "reconstruction.failed") {
       recon_failure = stringField(ev.params, "message");
       pending = false;

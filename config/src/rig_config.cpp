@@ -371,6 +371,12 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
       rig.specular_normal_sigma_px = r.num("specular_normal_sigma_px", 0.0, 0.0, 20.0);
     r.noOthers();
   }
+  if (top.has("calibration")) {
+    rig.calibration_file = expandHome(top.str("calibration"), base_dir);
+    std::error_code ec;
+    if (!fs::is_regular_file(rig.calibration_file, ec))
+      top.fail("calibration", "names no file (" + rig.calibration_file.string() + ")");
+  }
   top.noOthers();
 
   // Roles the sequencer needs; Rig::build checks the same, but here the error

@@ -6,6 +6,7 @@
 #include <spdlog/spdlog.h>
 
 #include "params.h"
+#include "polarig/geometry/calibration.h"
 
 namespace polarig::daemon {
 
@@ -401,10 +402,22 @@ Result<json> CaptureService::beginTakeLocked(const QueueItem& item) {
                               {"backend", c->backendName()},
                               {"exposure_ms", nsToMs(m.exposure_ns)}, {"readout_ms", nsToMs(m.readout_ns)}});
   }
+  json calibration;
+  if (!config_.calibration_file.empty()) {
+    // Read per take: a recalibration lands without a restart; a bad file
+    // fails the take's start naming it.
+    const std::string file = config_.calibration_file.string();
+    auto cal = geometry::readCalibration(config_.calibration_file);
+    if (!cal) return std::move(cal).error();
+    auto applied = geometry::applyCalibration(cal.value(), file, header.cameras);
+    if (!applied) return std::move(applied).error();
+    calibration = std::move(applied).value();
+  }
   const sequencer::Plan plan = sequencer_.preview(protocol.value());
   header.plan = plan.toJson();
   header.extra = {{"provenance", {{"daemon", "polarigd " POLARIG_VERSION}, {"rig", config_.name},
                                   {"config", config_.source}, {"sim", rig_.allSimulated()}}}};
+  if (!calibration.is_null()) header.extra["calibration"] = calibration;
   auto recorder = store_.beginTake(header);
   if (!recorder) return std::move(recorder).error();
 

@@ -5,6 +5,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include "polarig/geometry/geometry.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::daemon {
@@ -121,13 +122,38 @@ void ReconstructionWorker::run() {
       busy_ = false;
       ++(r ? completed_ : failed_);
     }
+    // Geometry after the maps when the take has two calibrated cameras
+    // (SESSION_FORMAT.md 1.1). Its failure leaves the maps complete: the
+    // event says why, with the maps' outputs.
+    nlohmann::json geometry;
+    if (r) {
+      auto skip = geometry::geometrySkipReason(job.dir);
+      if (!skip) {
+        geometry = {{"error", skip.error().message}};
+      } else if (skip.value()) {
+        geometry = {{"skipped", *skip.value()}};
+      } else {
+        geometry::GeometryOptions g;
+        g.threads = options.threads;
+        g.exr_compression = options.exr_compression;
+        g.cancel = &cancel_;
+        auto gr = geometry::reconstructGeometry(job.dir, g);
+        if (gr) {
+          geometry = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
+          spdlog::info("[{}] geometry in {:.2f} s", job.take_id, gr->seconds);
+        } else {
+          geometry = {{"error", gr.error().message}, {"reason", gr.error().reason}};
+          spdlog::error("[{}] geometry failed: {}", job.take_id, gr.error().message);
+        }
+      }
+    }
     if (r) {
       recordQc(job, qcOf(r->metrics, r->seconds));
       spdlog::info("[{}] reconstructed in {:.2f} s{}", job.take_id, r->seconds,
                    r->metrics.value("retake_advised", false) ? ": retake advised" : "");
       publish_("reconstruction.completed", {{"take_id", job.take_id}, {"path", job.dir.string()},
                                             {"outputs", r->outputs}, {"metrics", r->metrics},
-                                            {"seconds", r->seconds}});
+                                            {"seconds", r->seconds}, {"geometry", geometry}});
     } else {
       spdlog::error("[{}] reconstruction failed: {}", job.take_id, r.error().message);
       recordQc(job, {{"state", "failed"}, {"reason", r.error().reason}, {"message", r.error().message}});

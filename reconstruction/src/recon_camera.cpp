@@ -16,6 +16,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "plan.h"
+#include "polarig/reconstruction/undistort.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::reconstruction {
@@ -70,7 +71,25 @@ struct Params {
   // View ray in the rig frame for pixel (x, y): dir = x * ax + b(y).
   double rt[9];  // R^T row-major
   double fx = 1, fy = 1, cx = 0, cy = 0;
+  // With lens distortion: the view ray of every pixel (CV_32FC3, x y z, rig
+  // frame, not unit) instead of the pinhole's linear rows.
+  const cv::Mat* rays = nullptr;
 };
+
+// halfVectors with one ray per pixel (x y z interleaved).
+inline void halfVectorsRays(float* __restrict qx, float* __restrict qy, float* __restrict qz,
+                            const float* __restrict ok, int n, const float* __restrict ray) {
+  for (int i = 0; i < n; ++i) {
+    const float rx = ray[3 * i], ry = ray[3 * i + 1], rz = ray[3 * i + 2];
+    const float vinv = -1.0f / std::sqrt(rx * rx + ry * ry + rz * rz);
+    const float linv = 1.0f / (std::sqrt(qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i]) + 1e-30f);
+    const float hx = qx[i] * linv + rx * vinv, hy = qy[i] * linv + ry * vinv, hz = qz[i] * linv + rz * vinv;
+    const float hinv = ok[i] / (std::sqrt(hx * hx + hy * hy + hz * hz) + 1e-30f);
+    qx[i] = hx * hinv;
+    qy[i] = hy * hinv;
+    qz[i] = hz * hinv;
+  }
+}
 
 // Reflection vectors (unnormalised) to unit half vectors h = norm(r/|r| + v),
 // v the unit vector from the surface toward the camera = -(view ray); the
@@ -249,6 +268,8 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
             qy[i] *= okf[i];
             qz[i] *= okf[i];
           }
+        } else if (p.rays) {
+          halfVectorsRays(qx, qy, qz, okf, n, p.rays->ptr<float>(y) + 3 * static_cast<std::size_t>(x0));
         } else {
           halfVectors(qx, qy, qz, okf, n, static_cast<float>(x0), ax, ay, az, bx, by, bz);
         }
@@ -340,7 +361,9 @@ void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, doub
           qx[i] = in[3 * i + 2];
           ok[i] = m[x0 + i] ? 1.0f : 0.0f;
         }
-        if (half_vector) {
+        if (half_vector && p.rays) {
+          halfVectorsRays(qx, qy, qz, ok, n, p.rays->ptr<float>(y) + 3 * static_cast<std::size_t>(x0));
+        } else if (half_vector) {
           halfVectors(qx, qy, qz, ok, n, static_cast<float>(x0), r.ax, r.ay, r.az, r.bx, r.by, r.bz);
         } else {
           for (int i = 0; i < n; ++i) {
@@ -545,6 +568,19 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   p.fy = cam.fy;
   p.cx = cam.cx;
   p.cy = cam.cy;
+  cv::Mat rays;
+  if (plan.specular && std::any_of(cam.distortion.begin(), cam.distortion.end(), [](double d) { return d != 0; })) {
+    const cv::Mat grid = undistortedGrid(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.distortion);
+    rays.create(cam.height, cam.width, CV_32FC3);
+    for (int y = 0; y < cam.height; ++y) {
+      const auto* g = grid.ptr<cv::Vec2f>(y);
+      auto* r = rays.ptr<cv::Vec3f>(y);
+      for (int x = 0; x < cam.width; ++x)
+        for (int a = 0; a < 3; ++a)
+          r[x][a] = static_cast<float>(p.rt[a * 3] * g[x][0] + p.rt[a * 3 + 1] * g[x][1] + p.rt[a * 3 + 2]);
+    }
+    p.rays = &rays;
+  }
   p.defer_diffuse = opt.diffuse_normal_sigma_px > 0;
   p.defer_specular = opt.specular_normal_sigma_px > 0;
 

@@ -103,6 +103,14 @@ Result<CameraInfo> parseCamera(const json& c, std::size_t i) {
     if (!t[k].is_number()) return badManifest(where + ".translation must hold 3 numbers");
     cam.translation[k] = t[k].get<double>();
   }
+  if (c.contains("distortion")) {  // SESSION_FORMAT.md 1.1: absent means none
+    const json& d = c.at("distortion");
+    if (!d.is_array() || d.size() != 5) return badManifest(where + ".distortion must hold 5 numbers (k1 k2 p1 p2 k3)");
+    for (std::size_t k = 0; k < 5; ++k) {
+      if (!d[k].is_number()) return badManifest(where + ".distortion must hold 5 numbers (k1 k2 p1 p2 k3)");
+      cam.distortion[k] = d[k].get<double>();
+    }
+  }
   return cam;
 }
 

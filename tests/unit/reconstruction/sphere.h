@@ -17,6 +17,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "polarig/reconstruction/reconstruct.h"
+#include "polarig/reconstruction/undistort.h"
 
 namespace polarig::recontest {
 
@@ -107,14 +108,17 @@ inline std::vector<ShotFrame> render(const CameraInfo& cam, const std::vector<Sh
     truth->albedo = cv::Mat(cam.height, cam.width, CV_32FC1, cv::Scalar::all(0));
     truth->mask = cv::Mat(cam.height, cam.width, CV_8UC1, cv::Scalar::all(0));
   }
+  // Pixel centres to rays through the lens (pinhole when there is no distortion).
+  const cv::Mat grid = reconstruction::undistortedGrid(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
+                                                       cam.distortion);
   for (std::size_t s = 0; s < defs.size(); ++s) {
     auto pat = parsePattern(defs[s].pattern, static_cast<int>(leds.size()));
     const bool parallel = defs[s].polarization == "parallel";
     cv::Mat img(cam.height, cam.width, CV_16UC1);
     for (int y = 0; y < cam.height; ++y)
       for (int x = 0; x < cam.width; ++x) {
-        const Eigen::Vector3d d = (R.transpose() * Eigen::Vector3d((x - cam.cx) / cam.fx, (y - cam.cy) / cam.fy, 1))
-                                      .normalized();
+        const cv::Vec2f g = grid.at<cv::Vec2f>(y, x);
+        const Eigen::Vector3d d = (R.transpose() * Eigen::Vector3d(g[0], g[1], 1)).normalized();
         double radiance = sc.ambient;
         const double b = c.dot(d), disc = b * b - (c.squaredNorm() - sc.radius * sc.radius);
         if (disc > 0) {

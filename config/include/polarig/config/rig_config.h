@@ -59,6 +59,9 @@ struct RigConfig {
   std::size_t reconstruction_queue = 4;           // takes waiting for reconstruction, at most
   // Normal filters (pixels); unset: the reconstruction library's defaults.
   std::optional<double> diffuse_normal_sigma_px, specular_normal_sigma_px;
+  // A calibration file (`polarig calibrate`, SESSION_FORMAT.md "Calibration");
+  // empty: none. Every take copies its cameras' calibration into take.json.
+  std::filesystem::path calibration_file;
 };
 
 // The embedded simulated rig (config/rig.sim.json, compiled in).

@@ -58,6 +58,7 @@ struct CameraInfo {
   double fx = 1, fy = 1, cx = 0, cy = 0;
   std::array<double, 9> rotation{1, 0, 0, 0, 1, 0, 0, 0, 1};  // rig -> camera, row-major
   std::array<double, 3> translation{0, 0, 0};                 // X_cam = R X_rig + t
+  std::array<double, 5> distortion{0, 0, 0, 0, 0};            // k1 k2 p1 p2 k3 (OpenCV); view rays undistort
 };
 
 // One frame of one shot, decoded: CV_16UC1 linear sensor values.

@@ -1,0 +1,128 @@
+// Geometry of a take (SESSION_FORMAT.md "Geometry outputs"): stereo depth
+// from a calibrated camera pair on the cross-polarized full-on image, refined
+// with the normal maps (Nehab et al. 2005: a linear least squares in per-pixel
+// depth, positions for the low frequencies, normals for the high ones), a
+// mesh, previews and geometry.json. The steps are separate functions on data
+// in memory (tests and the bench call them); reconstructGeometry() runs them
+// on a take directory after reconstructTake() wrote the maps.
+// Thread-safety: reentrant.
+#pragma once
+
+#include <atomic>
+#include <filesystem>
+#include <optional>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+#include <opencv2/core.hpp>
+
+#include "polarig/common/result.h"
+#include "polarig/geometry/camera_model.h"
+
+namespace polarig::geometry {
+
+struct StereoOptions {
+  // Depths searched, metres along the reference camera's axis around the
+  // rig origin's depth (the subject's head, SESSION_FORMAT.md).
+  double depth_range_m = 0.15;
+  int block_size = 5;            // SGBM window, pixels (odd)
+  int uniqueness_ratio = 5;      // SGBM, percent
+  int lr_max_diff = 1;           // left-right check, pixels (SGBM disp12MaxDiff)
+  int speckle_window = 100;      // SGBM speckle filter, pixels (0: off)
+  int subpixel_iterations = 3;   // gradient refinement of SGBM's disparities on a window
+  int refine_window = 7;         // its window, pixels (odd)
+  double downscale = 1;          // >1: match on a reduced image, then refine at full resolution
+  int threads = 2;
+};
+
+struct StereoResult {
+  cv::Mat depth;  // CV_32FC1 on the reference grid: camera z, metres; 0 invalid
+  nlohmann::json info;  // rectification, disparity range, valid fractions, timing
+};
+
+// Stereo depth on `ref`'s pixel grid. Images: CV_32FC1 (the cross-polarized
+// full-on images, any linear scale), same size as their cameras; `ref_mask`
+// (CV_8UC1, optional) limits where depth is wanted. Errors: InvalidParams
+// naming the camera (sizes differ from the calibration, a zero baseline, no
+// overlap of the two views).
+Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& other, const cv::Mat& ref_image,
+                                 const cv::Mat& other_image, const cv::Mat& ref_mask, const StereoOptions& options);
+
+struct RefineOptions {
+  // Weight of the position term against the normal term, lambda E_p +
+  // (1 - lambda) E_n (Nehab et al.'s notation; both terms in metres^2 per
+  // pixel, so the split between the two bands depends on the pixel size: at
+  // 0.01 positions win for wavelengths above ~2 pi / sqrt(lambda) = 63 px).
+  // Chosen in docs/reconstruction.md "Geometry".
+  double lambda = 0.01;
+  // Normal correction (Nehab et al. section 4): the measured normals' band
+  // of wavelengths above this (Gaussian sigma = L / 2 pi on the surface) is
+  // replaced by the stereo surface's. Millimetres; 0: off.
+  double normal_lowpass_mm = 60;
+  int max_iterations = 400;  // conjugate gradient
+  double tolerance = 1e-7;   // relative residual
+  int threads = 2;
+};
+
+struct RefineResult {
+  cv::Mat depth;   // CV_32FC1, camera z, metres; 0 invalid
+  cv::Mat normal;  // CV_32FC3 (z, y, x) rig frame: normals of the refined surface
+  cv::Mat mask;    // CV_8UC1
+  nlohmann::json info;  // iterations, residuals, timing
+};
+
+// The refinement. `stereo_depth` as stereoDepth gives it; `normals` CV_32FC3
+// (z, y, x) unit rig-frame normals as the maps hold them, 0 where invalid.
+// Pixels need a depth and a normal.
+Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo_depth, const cv::Mat& normals,
+                                 const RefineOptions& options);
+
+// Points of a depth map in the rig frame: CV_32FC3 (z, y, x) as the EXR
+// wants them (R, G, B = x, y, z), 0 where depth is 0.
+cv::Mat positionsFromDepth(const CameraModel& cam, const cv::Mat& depth);
+// Normals of a depth map's surface (central differences), rig frame, (z, y, x).
+cv::Mat normalsFromDepth(const CameraModel& cam, const cv::Mat& depth);
+
+// Binary little-endian PLY of the grid: float x y z (rig frame, metres),
+// float nx ny nz, uchar red green blue (albedo, CV_32FC1 linear, shown
+// with sRGB gamma); triangles where a 2x2 block is valid and its depths
+// differ by less than `max_jump_m`. Returns vertex and face counts.
+struct MeshStats {
+  std::size_t vertices = 0, faces = 0;
+};
+Result<MeshStats> writeMeshPly(const std::filesystem::path& file, const CameraModel& cam, const cv::Mat& depth,
+                               const cv::Mat& normal, const cv::Mat& albedo, double max_jump_m);
+
+struct GeometryOptions {
+  // Reference/other camera ids; empty: each camera with its nearest by
+  // baseline, each unordered pair once, the first in take.json the reference.
+  std::vector<std::pair<std::string, std::string>> pairs;
+  StereoOptions stereo;
+  RefineOptions refine;
+  std::string exr_compression = "zip";
+  bool previews = true;
+  int threads = 2;
+  const std::atomic<bool>* cancel = nullptr;
+};
+
+struct GeometryOutcome {
+  nlohmann::json outputs;  // {"<camera>": {"dir", "mesh", ...}}
+  nlohmann::json metrics;  // {"<camera>": geometry.json metrics}
+  double seconds = 0;
+};
+
+// Why a take has no geometry, or nullopt when it can have some: fewer than
+// two calibrated cameras (take.json `calibration`, or cameras that carry
+// `distortion`). Bad manifests are errors.
+Result<std::optional<std::string>> geometrySkipReason(const std::filesystem::path& take_dir);
+
+// recon/geometry/<reference>/ for every pair, all or nothing (built in
+// temporary directories, renamed into place when all pairs succeeded).
+// Needs recon/<camera>/ from reconstructTake. Errors: one line naming the
+// camera or file (no calibration, image sizes that differ from it, cameras
+// that do not overlap, missing maps).
+Result<GeometryOutcome> reconstructGeometry(const std::filesystem::path& take_dir, const GeometryOptions& options);
+
+}  // namespace polarig::geometry
