@@ -13,3 +13,9 @@ add_executable(recon_filter_study recon_filter_study.cpp)
 target_link_libraries(recon_filter_study PRIVATE polarig_reconstruction opencv_imgcodecs CLI11::CLI11
   polarig_warnings)
 set_target_properties(recon_filter_study PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+
+# Geometry speed (issue 10): refinement of 1 MP, a 2 x 12 MP take's geometry.
+add_executable(geometry_bench geometry_bench.cpp)
+target_link_libraries(geometry_bench PRIVATE polarig_geometry polarig_config polarig_sim opencv_imgcodecs
+  opencv_imgproc opencv_calib3d opencv_aruco CLI11::CLI11 polarig_warnings)
+set_target_properties(geometry_bench PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)

@@ -8,3 +8,6 @@ build/release/bin/sequencer_bench --takes "${TAKES:-20}"
 echo
 echo "== frame path"
 build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
+echo
+echo "== geometry (refinement of 1 MP; a 2 x 12 MP take's geometry)"
+build/release/bin/geometry_bench --runs "${GEOMETRY_RUNS:-3}"

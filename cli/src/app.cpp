@@ -502,11 +502,13 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   recon->add_option("--specular-sigma", recon_sigma_s, "Gaussian filter of the specular normals, pixels (0: off)")
       ->check(CLI::Range(0.0, 20.0))
       ->capture_default_str();
-  bool recon_no_geometry = false, recon_geometry_only = false;
+  bool recon_no_geometry = false, recon_geometry_only = false, recon_uncalibrated = false;
   const geometry::GeometryOptions geometry_defaults;
   double recon_lambda = geometry_defaults.refine.lambda;
   recon->add_flag("--no-geometry", recon_no_geometry, "maps only: no stereo, refinement or mesh");
   recon->add_flag("--geometry-only", recon_geometry_only, "geometry from the maps already in recon/ (no maps)");
+  recon->add_flag("--uncalibrated", recon_uncalibrated,
+                  "geometry from take.json's cameras even without a calibration file (e.g. a sim rig's exact numbers)");
   recon->add_option("--lambda", recon_lambda, "refinement: weight of the stereo positions against the normals")
       ->check(CLI::Range(1e-6, 1.0))
       ->capture_default_str();
@@ -525,7 +527,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       } else if (recon_cam_opt->count() && !recon_geometry_only) {
         geometry_skipped = "--camera: one camera's maps";
       } else {
-        auto why = geometry::geometrySkipReason(recon_dir);
+        auto why = geometry::geometrySkipReason(recon_dir, !recon_uncalibrated);
         if (!why) {
           ctx.err() << "polarig: reconstruct: " << why.error().message << "\n";
           return kExitUsage;
@@ -551,6 +553,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
         geometry::GeometryOptions g;
         g.threads = recon_threads;
         g.refine.lambda = recon_lambda;
+        g.require_calibration = !recon_uncalibrated;
         auto gr = geometry::reconstructGeometry(recon_dir, g);
         if (!gr) {
           ctx.err() << "polarig: reconstruct: geometry: " << gr.error().message << "\n";

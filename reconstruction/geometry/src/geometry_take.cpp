@@ -43,7 +43,7 @@ struct TakeCameras {
   std::vector<std::string> uncalibrated;
 };
 
-Result<TakeCameras> readCameras(const fs::path& take_dir) {
+Result<TakeCameras> readCameras(const fs::path& take_dir, bool require_calibration) {
   const fs::path mpath = take_dir / "take.json";
   std::error_code ec;
   if (!fs::exists(mpath, ec))
@@ -60,9 +60,10 @@ Result<TakeCameras> readCameras(const fs::path& take_dir) {
   for (std::size_t i = 0; i < cams.size(); ++i) {
     auto c = cameraFromJson(cams[i], "take.json cameras[" + std::to_string(i) + "]");
     if (!c) return std::move(c).error();
-    // Calibrated: the take names its calibration, or the camera carries
-    // distortion coefficients (only a calibration gives those).
-    if (tc.calibration.is_object() || c.value().has_distortion)
+    // Calibrated: the take names its calibration file (SESSION_FORMAT.md 1.1:
+    // numbers typed into a rig config are not a calibration), unless the
+    // caller takes take.json's cameras as they are.
+    if (tc.calibration.is_object() || !require_calibration)
       tc.calibrated.push_back(std::move(c).value());
     else
       tc.uncalibrated.push_back(c.value().id);
@@ -196,12 +197,13 @@ std::vector<std::pair<std::size_t, std::size_t>> defaultPairs(const std::vector<
 
 }  // namespace
 
-Result<std::optional<std::string>> geometrySkipReason(const fs::path& take_dir) {
-  auto tc = readCameras(take_dir);
+Result<std::optional<std::string>> geometrySkipReason(const fs::path& take_dir, bool require_calibration) {
+  auto tc = readCameras(take_dir, require_calibration);
   if (!tc) return std::move(tc).error();
   if (tc->calibrated.size() >= 2) return std::optional<std::string>();
-  std::string why = "take.json has " + std::to_string(tc->calibrated.size()) +
-                    " calibrated camera(s), geometry needs two (no \"calibration\" and no camera with \"distortion\")";
+  std::string why = tc->calibration.is_object() || !require_calibration
+                        ? "take.json has " + std::to_string(tc->calibrated.size()) + " camera(s), geometry needs two"
+                        : "take.json names no calibration (polarig calibrate, then the rig config's \"calibration\")";
   return std::optional<std::string>(why);
 }
 
@@ -209,15 +211,17 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
   const auto t0 = std::chrono::steady_clock::now();
   std::error_code ec;
   const fs::path take_dir = fs::absolute(take_dir_in, ec);
-  auto tcr = readCameras(take_dir);
+  auto tcr = readCameras(take_dir, opt.require_calibration);
   if (!tcr) return std::move(tcr).error();
   const TakeCameras& tc = tcr.value();
   const auto& cams = tc.calibrated;
   if (cams.size() < 2)
     return paramError("calibration", "no_calibration",
-                      take_dir.string() + "/take.json: " + std::to_string(cams.size()) +
-                          " calibrated camera(s), geometry needs two (run polarig calibrate and name the file in "
-                          "the rig config)");
+                      tc.calibration.is_object() || !opt.require_calibration
+                          ? take_dir.string() + "/take.json: " + std::to_string(cams.size()) +
+                                " camera(s), geometry needs two"
+                          : take_dir.string() + "/take.json names no calibration (run polarig calibrate and name "
+                                                "the file in the rig config's \"calibration\")");
   auto comp = exrCompression(opt.exr_compression);
   if (!comp) return std::move(comp).error();
   std::vector<std::pair<std::size_t, std::size_t>> pairs;

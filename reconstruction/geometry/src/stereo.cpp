@@ -114,7 +114,6 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   const cv::Matx33d turn = rotZ(-std::atan2(other_centre[1], other_centre[0]));
   R1 = turn * R1;
   R2 = turn * R2;
-  const double f = std::sqrt(ref.fx * ref.fy) / std::max(1.0, opt.downscale);
   const double B = cv::norm(other_centre);
 
   // Depths searched: around the rig origin (the subject) along the axis.
@@ -123,6 +122,15 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   if (z0 <= opt.depth_range_m * 0.5)
     return paramError("pairs", "no_overlap", "camera " + ref.id + " does not face the rig origin (the subject)");
   const double zmin = std::max(0.05, z0 - opt.depth_range_m), zmax = z0 + opt.depth_range_m;
+  // Matching costs width x height x disparities: large sensors match on a
+  // reduced image (auto: at most kMaxDisparities searched), the refinement
+  // with the normals brings the detail back.
+  constexpr double kMaxDisparities = 384;
+  const double f_full = std::sqrt(ref.fx * ref.fy);
+  const double downscale =
+      opt.downscale > 0 ? opt.downscale : std::max(1.0, f_full * B * (1 / zmin - 1 / zmax) / kMaxDisparities);
+  const double f = f_full / downscale;
+  info["downscale"] = downscale;
   const int dmin = static_cast<int>(std::floor(f * B / zmax));
   const int ndisp = std::max(16, (static_cast<int>(std::ceil(f * B / zmin)) - dmin + 15) / 16 * 16);
 

@@ -307,14 +307,16 @@ TEST_F(GeometryTake, BadInputNamesItAndWritesNothing) {
   expectError("camera cam1: image is 480x400, its calibration is for 960x400");
   // No calibration: geometry is skipped, and asking for it is an error.
   m = manifest_;
-  m.erase("calibration");
-  for (auto& c : m["cameras"]) c.erase("distortion");
+  m.erase("calibration");  // the cameras still carry distortion: typed numbers are no calibration
   std::ofstream(take_ / "take.json") << m.dump(2);
   auto skip = geometry::geometrySkipReason(take_);
   ASSERT_TRUE(skip.ok());
   ASSERT_TRUE(skip.value());
-  EXPECT_NE(skip.value()->find("0 calibrated camera(s)"), std::string::npos);
-  expectError("0 calibrated camera(s), geometry needs two");
+  EXPECT_NE(skip.value()->find("take.json names no calibration"), std::string::npos) << *skip.value();
+  expectError("take.json names no calibration (run polarig calibrate");
+  auto uncal = geometry::geometrySkipReason(take_, false);
+  ASSERT_TRUE(uncal.ok());
+  EXPECT_FALSE(uncal.value());
   // Maps missing.
   std::ofstream(take_ / "take.json") << manifest_.dump(2);
   fs::remove(take_ / "recon" / "cam1" / "albedo_diffuse.exr");

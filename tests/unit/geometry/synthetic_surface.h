@@ -8,6 +8,7 @@
 #include <vector>
 
 #include <opencv2/core.hpp>
+#include <opencv2/core/utility.hpp>
 
 #include "polarig/geometry/camera_model.h"
 #include "polarig/reconstruction/undistort.h"
@@ -94,22 +95,30 @@ inline SurfaceView renderSurface(const geometry::CameraModel& c, const Surface& 
     p = o + t * d;
     return std::abs(p[0]) < half_m && std::abs(p[1]) < half_m && std::abs(f1) < 1e-8;
   };
-  for (int y = 0; y < c.height; ++y)
-    for (int x = 0; x < c.width; ++x) {
-      cv::Vec3d p;
-      double t;
-      if (cast(grid1.at<cv::Vec2f>(y, x), p, t)) {
-        v.depth.at<float>(y, x) = static_cast<float>(t);  // camera z: d has unit z
-        const cv::Vec3d n = s.normal(p[0], p[1]);
-        v.normal.at<cv::Vec3f>(y, x) = cv::Vec3f(static_cast<float>(n[2]), static_cast<float>(n[1]), static_cast<float>(n[0]));
-        v.mask.at<std::uint8_t>(y, x) = 255;
+  cv::parallel_for_(cv::Range(0, c.height), [&](const cv::Range& rows) {
+    for (int y = rows.start; y < rows.end; ++y)
+      for (int x = 0; x < c.width; ++x) {
+        cv::Vec3d p;
+        double t;
+        const bool hit = cast(grid1.at<cv::Vec2f>(y, x), p, t);
+        if (hit) {
+          v.depth.at<float>(y, x) = static_cast<float>(t);  // camera z: d has unit z
+          const cv::Vec3d n = s.normal(p[0], p[1]);
+          v.normal.at<cv::Vec3f>(y, x) =
+              cv::Vec3f(static_cast<float>(n[2]), static_cast<float>(n[1]), static_cast<float>(n[0]));
+          v.mask.at<std::uint8_t>(y, x) = 255;
+        }
+        if (ss == 1) {
+          v.image.at<float>(y, x) = hit ? static_cast<float>(tex.albedo(p[0], p[1])) : 0.f;
+          continue;
+        }
+        double sum = 0;
+        for (int j = 0; j < ss; ++j)
+          for (int i = 0; i < ss; ++i)
+            if (cast(grid.at<cv::Vec2f>(y * ss + j, x * ss + i), p, t)) sum += tex.albedo(p[0], p[1]);
+        v.image.at<float>(y, x) = static_cast<float>(sum / (ss * ss));
       }
-      double sum = 0;
-      for (int j = 0; j < ss; ++j)
-        for (int i = 0; i < ss; ++i)
-          if (cast(grid.at<cv::Vec2f>(y * ss + j, x * ss + i), p, t)) sum += tex.albedo(p[0], p[1]);
-      v.image.at<float>(y, x) = static_cast<float>(sum / (ss * ss));
-    }
+  });
   return v;
 }
 

@@ -33,7 +33,9 @@ struct StereoOptions {
   int speckle_window = 100;      // SGBM speckle filter, pixels (0: off)
   int subpixel_iterations = 3;   // gradient refinement of SGBM's disparities on a window
   int refine_window = 7;         // its window, pixels (odd)
-  double downscale = 1;          // >1: match on a reduced image, then refine at full resolution
+  // Match on an image reduced by this (>= 1; 0: auto, so that at most 384
+  // disparities are searched: 12 MP sensors match at about 3 MP).
+  double downscale = 0;
   int threads = 2;
 };
 
@@ -101,6 +103,10 @@ struct GeometryOptions {
   std::vector<std::pair<std::string, std::string>> pairs;
   StereoOptions stereo;
   RefineOptions refine;
+  // Geometry needs take.json "calibration" (cameras from a calibration
+  // file); false: take.json's cameras as they are (e.g. a sim rig's exact
+  // typed numbers).
+  bool require_calibration = true;
   std::string exr_compression = "zip";
   bool previews = true;
   int threads = 2;
@@ -113,10 +119,11 @@ struct GeometryOutcome {
   double seconds = 0;
 };
 
-// Why a take has no geometry, or nullopt when it can have some: fewer than
-// two calibrated cameras (take.json `calibration`, or cameras that carry
-// `distortion`). Bad manifests are errors.
-Result<std::optional<std::string>> geometrySkipReason(const std::filesystem::path& take_dir);
+// Why a take has no geometry, or nullopt when it can have some: no
+// take.json `calibration` (unless !require_calibration), fewer than two
+// cameras. Bad manifests are errors.
+Result<std::optional<std::string>> geometrySkipReason(const std::filesystem::path& take_dir,
+                                                      bool require_calibration = true);
 
 // recon/geometry/<reference>/ for every pair, all or nothing (built in
 // temporary directories, renamed into place when all pairs succeeded).

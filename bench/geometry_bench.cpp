@@ -1,0 +1,165 @@
+// Geometry speed (issue 10): the Nehab refinement of a 1 MP depth map, and a
+// whole take's geometry at 2 x 12 MP (stereo, refinement, mesh, files) with
+// the split between stages. The scene is the geometry tests' textured height
+// field (tests/unit/geometry/synthetic_surface.h), rendered here; the maps
+// (albedo, specular normals with 1 degree noise, mask) are written as
+// reconstructTake would, then reconstructGeometry runs on them. Medians of
+// several runs.
+//
+//   build/release/bin/geometry_bench [--runs N] [--refine-width W] [--take-width W] [--dir DIR] [--no-take]
+#include <stdlib.h>
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+
+#include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+
+#include "../tests/unit/geometry/synthetic_rig.h"
+#include "../tests/unit/geometry/synthetic_surface.h"
+#include "bench_util.h"
+#include "polarig/geometry/geometry.h"
+
+using namespace polarig;
+using namespace polarig::geotest;
+using nlohmann::json;
+
+namespace {
+
+double nowMs() {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+cv::Mat noisy(const cv::Mat& normal, double deg, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<double> g(0, deg * M_PI / 180);
+  cv::Mat out = normal.clone();
+  for (int y = 0; y < out.rows; ++y)
+    for (int x = 0; x < out.cols; ++x) {
+      cv::Vec3f& m = out.at<cv::Vec3f>(y, x);
+      if (m == cv::Vec3f(0, 0, 0)) continue;
+      const cv::Vec3d n = cv::normalize(cv::Vec3d(m[0], m[1], m[2]) + cv::Vec3d(g(rng), g(rng), g(rng)));
+      m = cv::Vec3f(n);
+    }
+  return out;
+}
+
+// Two cameras 0.2 m apart at 0.55 m, focal chosen so the patch (0.2 m) fills
+// the frame's height; width x 3/4 pixels.
+std::pair<CameraModel, CameraModel> cameras(int width) {
+  const int height = width * 3 / 4;
+  const double f = height / 2.0 * 0.55 / 0.09;
+  return {lookAt("cam0", width, height, f, {0.10, 0.01, 0.55}, {0, 0, 0.02}, {-0.06, 0.03, 0.0002, -0.0001, 0}),
+          lookAt("cam1", width, height, f, {-0.10, 0.02, 0.55}, {0, 0, 0.02}, {-0.05, 0.02, -0.0002, 0.0002, 0})};
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"geometry speed: refinement of 1 MP, a 2 x 12 MP take's geometry"};
+  int runs = 3, refine_width = 1152, take_width = 4000;
+  std::string dir = "/tmp/polarig-geometry-bench";
+  bool no_take = false;
+  app.add_option("--runs", runs, "runs per figure (median)");
+  app.add_option("--refine-width", refine_width, "refinement image width (x 3/4 high; 1152: 1.0 MP)");
+  app.add_option("--take-width", take_width, "take camera width (x 3/4 high; 4000: 12 MP)");
+  app.add_option("--dir", dir, "where the bench take is written");
+  app.add_flag("--no-take", no_take, "only the refinement");
+  CLI11_PARSE(app, argc, argv);
+  setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 0);
+  std::printf("machine: %s\n", bench::machineLine().c_str());
+  const Surface surf;
+  const Texture tex;
+
+  {  // Refinement alone: truth + noise in, so only refineDepth is timed.
+    const auto [ref, other] = cameras(refine_width);
+    (void)other;
+    const SurfaceView v = renderSurface(ref, surf, tex, 0.1, 1);
+    std::mt19937 rng(1);
+    std::normal_distribution<double> g(0, 0.15e-3);
+    cv::Mat depth = v.depth.clone();
+    for (int y = 0; y < depth.rows; ++y)
+      for (int x = 0; x < depth.cols; ++x)
+        if (depth.at<float>(y, x) > 0) depth.at<float>(y, x) += static_cast<float>(g(rng));
+    const cv::Mat normals = noisy(v.normal, 1.0, 2);
+    std::vector<double> total, solve, build, correct, its;
+    for (int r = 0; r < runs; ++r) {
+      auto res = geometry::refineDepth(ref, depth, normals, {});
+      if (!res) {
+        std::fprintf(stderr, "refine: %s\n", res.error().message.c_str());
+        return 1;
+      }
+      const json& t = res->info["timing_ms"];
+      total.push_back(t.value("total", 0.0));
+      solve.push_back(t.value("solve", 0.0));
+      build.push_back(t.value("build", 0.0));
+      correct.push_back(t.value("normal_correction", 0.0));
+      its.push_back(res->info.value("iterations", 0));
+    }
+    std::printf("refinement, %dx%d (%.2f MP, %d px valid): median %.0f ms (target <= 1500 ms): normal correction "
+                "%.0f, build %.0f, CG solve %.0f (%.0f iterations)\n",
+                ref.width, ref.height, ref.width * ref.height / 1e6, cv::countNonZero(v.mask), bench::median(total),
+                bench::median(correct), bench::median(build), bench::median(solve), bench::median(its));
+  }
+  if (no_take) return 0;
+
+  // A whole take's geometry from maps on disk.
+  const auto [ref, other] = cameras(take_width);
+  const fs::path take = fs::path(dir) / "001-bench";
+  fs::remove_all(take);
+  json cams = json::array();
+  const double r0 = nowMs();
+  for (const CameraModel* c : {&ref, &other}) {
+    const SurfaceView v = renderSurface(*c, surf, tex, 0.1, 1);
+    cams.push_back(geometry::cameraToJson(*c));
+    const fs::path d = take / "recon" / c->id;
+    fs::create_directories(d);
+    cv::imwrite((d / "albedo_diffuse.exr").string(), v.image);
+    cv::imwrite((d / "normal_specular.exr").string(), noisy(v.normal, 1.0, 3));
+    cv::imwrite((d / "mask.png").string(), v.mask);
+  }
+  std::ofstream(take / "take.json") << json{{"format", "polarig.take/1"}, {"take_id", "001-bench"},
+                                             {"cameras", cams}, {"calibration", {{"id", "bench"}, {"file", "-"}}}}
+                                           .dump(2);
+  std::printf("take: 2 cameras %dx%d (%.1f MP) rendered and written in %.1f s\n", ref.width, ref.height,
+              ref.width * ref.height / 1e6, (nowMs() - r0) / 1000);
+  std::vector<double> total, load, rectify, sgbm, subpixel, tri, corr, build, solve, normals, write;
+  json last;
+  for (int r = 0; r < runs; ++r) {
+    auto res = geometry::reconstructGeometry(take, {});
+    if (!res) {
+      std::fprintf(stderr, "geometry: %s\n", res.error().message.c_str());
+      return 1;
+    }
+    total.push_back(res->seconds * 1000);
+    const json t = res->metrics["cam0"]["timing_ms"];
+    load.push_back(t.value("load", 0.0));
+    rectify.push_back(t["stereo"].value("rectify", 0.0));
+    sgbm.push_back(t["stereo"].value("sgbm", 0.0));
+    subpixel.push_back(t["stereo"].value("subpixel", 0.0));
+    tri.push_back(t["stereo"].value("triangulate", 0.0));
+    corr.push_back(t["refine"].value("normal_correction", 0.0));
+    build.push_back(t["refine"].value("build", 0.0));
+    solve.push_back(t["refine"].value("solve", 0.0));
+    normals.push_back(t["refine"].value("normals", 0.0));
+    write.push_back(t.value("write", 0.0));
+    last = res->metrics["cam0"];
+  }
+  const double other_ms = bench::median(total) - bench::median(load) - bench::median(rectify) - bench::median(sgbm) -
+                          bench::median(subpixel) - bench::median(tri) - bench::median(corr) - bench::median(build) -
+                          bench::median(solve) - bench::median(normals) - bench::median(write);
+  std::printf("whole take's geometry: median %.2f s (target <= 20 s); coverage %.1f %%, %zu vertices, %zu faces\n",
+              bench::median(total) / 1000, 100 * last.value("coverage", 0.0),
+              last["mesh"].value("vertices", std::size_t{0}), last["mesh"].value("faces", std::size_t{0}));
+  std::printf("  load maps %.0f ms | stereo: rectify %.0f, SGBM %.0f, subpixel %.0f, triangulate %.0f | refine: "
+              "normal correction %.0f, build %.0f, CG %.0f, normals %.0f | write (EXR, PLY, PNG, fsync) %.0f | rest %.0f\n",
+              bench::median(load), bench::median(rectify), bench::median(sgbm), bench::median(subpixel),
+              bench::median(tri), bench::median(corr), bench::median(build), bench::median(solve),
+              bench::median(normals), bench::median(write), other_ms);
+  fs::remove_all(take);
+  return 0;
+}
