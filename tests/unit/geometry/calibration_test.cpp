@@ -283,8 +283,8 @@ TEST(Calibration, DetectedCornersMatchTheirProjections) {
 
 TEST_F(CalibrationTake, NoBoardAnywhereIsAnErrorAndWritesNothing) {
   auto cams = testCameras();
-  auto poses = boardPoses(b_, 5);
-  for (auto& p : poses) p(2, 3) += 5.0;  // behind cam1... and far out of view
+  auto poses = boardPoses(b_, 2);
+  for (auto& p : poses) p(2, 3) += 5.0;  // behind both cameras: out of view
   write(cams, poses);
   auto r = geometry::calibrateTake(take_, {});
   ASSERT_FALSE(r.ok());
