@@ -521,18 +521,18 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       o.specular_normal_sigma_px = recon_sigma_s;
       // Geometry when take.json has two calibrated cameras (SESSION_FORMAT.md
       // 1.1); decided before the maps so a bad manifest writes nothing.
-      std::optional<std::string> geometry_skipped;
+      std::optional<std::string> geometry_skipped, geometry_error;
       if (recon_no_geometry) {
         geometry_skipped = "--no-geometry";
       } else if (recon_cam_opt->count() && !recon_geometry_only) {
         geometry_skipped = "--camera: one camera's maps";
       } else {
+        // A manifest the maps reject is reported in the maps' words first.
         auto why = geometry::geometrySkipReason(recon_dir, !recon_uncalibrated);
-        if (!why) {
-          ctx.err() << "polarig: reconstruct: " << why.error().message << "\n";
-          return kExitUsage;
-        }
-        geometry_skipped = why.value();
+        if (why)
+          geometry_skipped = why.value();
+        else
+          geometry_error = why.error().message;
       }
       json result = json::object();
       if (!recon_geometry_only) {
@@ -545,6 +545,10 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
         result = {{"outputs", r.value().outputs}, {"metrics", r.value().metrics}, {"seconds", r.value().seconds}};
       } else if (geometry_skipped) {
         ctx.err() << "polarig: reconstruct: no geometry: " << *geometry_skipped << "\n";
+        return kExitUsage;
+      }
+      if (geometry_error) {
+        ctx.err() << "polarig: reconstruct: geometry: " << *geometry_error << "\n";
         return kExitUsage;
       }
       if (geometry_skipped) {

@@ -55,6 +55,7 @@ Result<TakeCameras> readCameras(const fs::path& take_dir, bool require_calibrati
   if (tc.manifest.is_discarded() || !tc.manifest.is_object())
     return paramError("take.json", "bad_manifest", "take.json: not a JSON object");
   tc.calibration = tc.manifest.value("calibration", json());
+  if (require_calibration && !tc.calibration.is_object()) return tc;  // no geometry: nothing more to read
   const json cams = tc.manifest.value("cameras", json::array());
   if (!cams.is_array()) return paramError("take.json", "bad_manifest", "take.json: cameras must be an array");
   for (std::size_t i = 0; i < cams.size(); ++i) {
