@@ -14,3 +14,6 @@ build/release/bin/load_bench --takes "${LOAD_TAKES:-10}"
 echo
 echo "== sim rendering, ellipsoid vs face"
 build/release/bin/sim_render_bench --rounds "${SIM_ROUNDS:-3}" --frames "${SIM_FRAMES:-30}"
+echo
+echo "== geometry (refinement of 1 MP; a 2 x 12 MP take's geometry)"
+build/release/bin/geometry_bench --runs "${GEOMETRY_RUNS:-3}"

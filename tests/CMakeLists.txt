@@ -14,10 +14,10 @@ function(polarig_add_test name)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT 240)
 endfunction()
 
-set(test_modules common drivers sim sequencer storage reconstruction protocol config daemon cli
+set(test_modules common drivers sim sequencer storage reconstruction geometry protocol config daemon cli
   aravis v4l2 modbus gpio ftdi)
 if(POLARIG_RECONSTRUCTION_ONLY)
-  set(test_modules reconstruction cli)
+  set(test_modules reconstruction geometry cli)
 endif()
 foreach(module IN LISTS test_modules)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/unit/${module}/CMakeLists.txt)

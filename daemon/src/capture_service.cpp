@@ -7,6 +7,7 @@
 #include <spdlog/spdlog.h>
 
 #include "params.h"
+#include "polarig/geometry/calibration.h"
 
 namespace polarig::daemon {
 
@@ -434,10 +435,22 @@ Result<json> CaptureService::startTake(const QueueItem& item) {
     if (std::any_of(k.distortion.begin(), k.distortion.end(), [](double d) { return d != 0; }))
       header.cameras.back()["distortion"] = k.distortion;
   }
+  json calibration;
+  if (!config_.calibration_file.empty()) {
+    // Read per take: a recalibration lands without a restart; a bad file
+    // fails the take's start naming it.
+    const std::string file = config_.calibration_file.string();
+    auto cal = geometry::readCalibration(config_.calibration_file);
+    if (!cal) return std::move(cal).error();
+    auto applied = geometry::applyCalibration(cal.value(), file, header.cameras);
+    if (!applied) return std::move(applied).error();
+    calibration = std::move(applied).value();
+  }
   const sequencer::Plan plan = sequencer_.preview(protocol.value());
   header.plan = plan.toJson();
   header.extra["provenance"] = {{"daemon", "polarigd " POLARIG_VERSION}, {"rig", config_.name},
                                 {"config", config_.source}, {"sim", rig_.allSimulated()}};
+  if (!calibration.is_null()) header.extra["calibration"] = calibration;
   auto recorder = store_.beginTake(header);
   refreshSession();  // its take count
   if (!recorder) return std::move(recorder).error();
