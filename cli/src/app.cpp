@@ -502,15 +502,15 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
   recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
       ->check(CLI::PositiveNumber);
-  const reconstruction::ReconOptions recon_defaults;
-  double recon_sigma_d = recon_defaults.diffuse_normal_sigma_px;
-  double recon_sigma_s = recon_defaults.specular_normal_sigma_px;
-  recon->add_option("--diffuse-sigma", recon_sigma_d, "Gaussian filter of the diffuse normals, pixels (0: off)")
-      ->check(CLI::Range(0.0, 20.0))
-      ->capture_default_str();
-  recon->add_option("--specular-sigma", recon_sigma_s, "Gaussian filter of the specular normals, pixels (0: off)")
-      ->check(CLI::Range(0.0, 20.0))
-      ->capture_default_str();
+  double recon_sigma_d = 0, recon_sigma_s = 0;
+  auto* recon_sd_opt =
+      recon->add_option("--diffuse-sigma", recon_sigma_d,
+                        "Gaussian filter of the diffuse normals, pixels (0: off; default: chosen per take)")
+          ->check(CLI::Range(0.0, 20.0));
+  auto* recon_ss_opt =
+      recon->add_option("--specular-sigma", recon_sigma_s,
+                        "Gaussian filter of the specular normals, pixels (0: off; default: chosen per take)")
+          ->check(CLI::Range(0.0, 20.0));
   bool recon_no_geometry = false, recon_geometry_only = false, recon_uncalibrated = false;
   const geometry::GeometryOptions geometry_defaults;
   double recon_lambda = geometry_defaults.refine.lambda;
@@ -521,13 +521,13 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   recon->add_option("--lambda", recon_lambda, "refinement: weight of the stereo positions against the normals")
       ->check(CLI::Range(1e-6, 1.0))
       ->capture_default_str();
-  recon->callback([&, recon_cam_opt] {
-    action = [&, recon_cam_opt](Context& ctx) {
+  recon->callback([&, recon_cam_opt, recon_sd_opt, recon_ss_opt] {
+    action = [&, recon_cam_opt, recon_sd_opt, recon_ss_opt](Context& ctx) {
       reconstruction::ReconOptions o;
       if (recon_cam_opt->count()) o.camera = recon_camera;
       o.threads = recon_threads;
-      o.diffuse_normal_sigma_px = recon_sigma_d;
-      o.specular_normal_sigma_px = recon_sigma_s;
+      if (recon_sd_opt->count()) o.diffuse_normal_sigma_px = recon_sigma_d;
+      if (recon_ss_opt->count()) o.specular_normal_sigma_px = recon_sigma_s;
       if (!batch.sessions.empty()) {
         if (!recon_dir.empty()) {
           ctx.err() << "polarig: reconstruct: give TAKE_DIR or --session, not both\n";
