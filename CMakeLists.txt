@@ -26,6 +26,7 @@ find_package(nlohmann_json 3 CONFIG REQUIRED)
 find_package(spdlog CONFIG REQUIRED)
 find_package(OpenCV 4 REQUIRED COMPONENTS core imgcodecs imgproc)
 find_package(Eigen3 3.3 NO_MODULE REQUIRED)
+find_package(OpenEXR 3 CONFIG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 
 # Hardware libraries: detected and reported here; their back ends come with

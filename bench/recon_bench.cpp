@@ -1,16 +1,26 @@
 // Reconstruction speed: one 12 MP camera (4096x3000, 12 bit) of a 15-shot
-// polarized-gradient take, an analytic sphere rendered here (the sim's
-// renderer is not reachable from the library). Reports the per-pixel work
+// polarized-gradient take, an analytic sphere rendered here with the sim's
+// sensor noise (4 e-/DN photon noise, 2 DN read noise; the sim's renderer is
+// not reachable from the library). Reports the per-pixel work
 // (reconstructCamera) in ms, the ratio to a memory-bandwidth bound measured
 // in the same run (bytes the per-pixel work reads and writes / memcpy
-// bandwidth), and the whole reconstructTake with PGM decoding and EXR/PNG
-// writing, medians of several runs.
+// bandwidth), and reconstructTake from frames on disk to every output file
+// flushed to disk, beside the OpenCV path it replaced (cv::imread, EXR zip
+// through cv::imencode, one atomic rename and directory sync per file),
+// alternated run by run, medians.
 //
-//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H]
+//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H] [--exr C]
 #include <unistd.h>
 
+#include <fcntl.h>
+
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <functional>
+#include <optional>
+#include <random>
+#include <thread>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -22,6 +32,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "bench_util.h"
+#include "polarig/common/files.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 using namespace polarig;
@@ -65,6 +76,12 @@ std::vector<ShotFrame> renderSphere(const CameraInfo& c) {
     shots[s].file = "frames/cam0/" + ShotSpec{shots[s].pattern, shots[s].polarization}.fileStem(static_cast<int>(s)) + ".pgm";
   }
   const double g = 1.2 * (4095 - 64), R = 0.12, m = 40, cm = (m + 1) / (m + 2);
+  std::mt19937_64 rng(1);
+  std::vector<double> table(65536);  // unit normal deviates, indexed by 16 random bits
+  {
+    std::normal_distribution<double> unit(0, 1);
+    for (double& v : table) v = unit(rng);
+  }
   for (int y = 0; y < c.height; ++y)
     for (int x = 0; x < c.width; ++x) {
       // Ray from (0,0,1) through the pixel, in the rig frame (R maps y,z flips).
@@ -94,7 +111,10 @@ std::vector<ShotFrame> renderSphere(const CameraInfo& c) {
         double rad = 0.01;
         if (hit && P.kind != Pattern::Kind::Dark)
           rad += rho * (a + 2.0 / 3.0 * bn) / 2 + (shots[s].polarization == Polarization::Parallel ? ks * (a + cm * br) : 0);
-        shots[s].image.at<std::uint16_t>(y, x) = static_cast<std::uint16_t>(std::min(4095.0, g * rad + 64.5));
+        const double dn = g * rad;  // photons: variance dn / 4 (4 e-/DN); read noise 2 DN
+        const double noisy = dn + std::sqrt(dn / 4.0 + 4.0) * table[(rng() >> 48) & 0xffff];
+        shots[s].image.at<std::uint16_t>(y, x) =
+            static_cast<std::uint16_t>(std::clamp(noisy + 64.5, 0.0, 4095.0));
       }
     }
   return shots;
@@ -111,6 +131,84 @@ double memcpyGBps(std::size_t bytes, int runs) {
     a[static_cast<std::size_t>(i)] = b[static_cast<std::size_t>(i) + 1];
   }
   return bench::median(gbps);
+}
+
+struct IoTimes {
+  double total = 0, load = 0, compute = 0, write = 0;
+};
+
+// The path reconstructTake took before 2026-12-17 (main at 966642e), kept here
+// as the baseline measured in the same run: frames decoded by cv::imread on
+// `threads` threads, the same compute, every map encoded by cv::imencode (EXR
+// zip, float) and written by writeFileAtomic (temporary name, fdatasync,
+// rename, directory sync), files spread over `threads` threads. Previews are
+// left out (they were, and are, small), so the baseline is if anything
+// faster than it was.
+std::optional<IoTimes> openCvPath(const fs::path& dir, const CameraInfo& cam, const std::vector<ShotFrame>& like,
+                                  const ReconOptions& opt) {
+  setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 0);
+  IoTimes t;
+  const double t0 = nowMs();
+  std::vector<ShotFrame> shots = like;
+  std::atomic<std::size_t> next{0};
+  auto parallel = [&](std::size_t n, const std::function<void(std::size_t)>& f) {
+    next = 0;
+    auto work = [&] {
+      for (std::size_t i; (i = next.fetch_add(1)) < n;) f(i);
+    };
+    std::vector<std::thread> pool;
+    for (int k = 1; k < opt.threads; ++k) pool.emplace_back(work);
+    work();
+    for (auto& th : pool) th.join();
+  };
+  parallel(shots.size(), [&](std::size_t i) {
+    shots[i].image = cv::imread((dir / shots[i].file).string(), cv::IMREAD_UNCHANGED);
+  });
+  for (const auto& s : shots)
+    if (s.image.empty()) return std::nullopt;
+  const double t1 = nowMs();
+  CameraMaps maps;
+  if (!reconstructCameraInto(cam, shots, {}, opt, maps)) return std::nullopt;
+  const double t2 = nowMs();
+  const fs::path out = dir / "recon-opencv";
+  fs::remove_all(out);
+  fs::create_directories(out);
+  const std::vector<int> exr{cv::IMWRITE_EXR_TYPE, cv::IMWRITE_EXR_TYPE_FLOAT, cv::IMWRITE_EXR_COMPRESSION,
+                             cv::IMWRITE_EXR_COMPRESSION_ZIP};
+  const std::pair<const char*, const cv::Mat*> files[] = {{"normal_diffuse.exr", &maps.normal_diffuse},
+                                                          {"normal_specular.exr", &maps.normal_specular},
+                                                          {"albedo_diffuse.exr", &maps.albedo_diffuse},
+                                                          {"albedo_specular.exr", &maps.albedo_specular},
+                                                          {"mask.png", &maps.mask}};
+  std::atomic<bool> ok{true};
+  parallel(std::size(files), [&](std::size_t i) {
+    std::vector<uchar> buf;
+    const fs::path p = out / files[i].first;
+    const bool is_exr = p.extension() == ".exr";
+    if (!cv::imencode(p.extension().string(), *files[i].second, buf, is_exr ? exr : std::vector<int>{}) ||
+        !writeFileAtomic(p, std::string_view(reinterpret_cast<const char*>(buf.data()), buf.size()), true))
+      ok = false;
+  });
+  if (!ok || !writeFileAtomic(out / "recon.json", maps.info.dump(2), true) || !syncDirectory(out)) return std::nullopt;
+  const double t3 = nowMs();
+  t.load = t1 - t0;
+  t.compute = t2 - t1;
+  t.write = t3 - t2;
+  t.total = t3 - t0;
+  return t;
+}
+
+// Drops the take's frames from the page cache (they are clean: written and
+// flushed), so the next decode reads them from the disk.
+void dropFromCache(const fs::path& dir) {
+  for (const auto& e : fs::recursive_directory_iterator(dir / "frames")) {
+    if (!e.is_regular_file()) continue;
+    const int fd = ::open(e.path().c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) continue;
+    ::fdatasync(fd);
+    ::posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED);
+    ::close(fd);
+  }
 }
 
 }  // namespace
@@ -179,12 +277,16 @@ int main(int argc, char** argv) {
   std::printf("per-pixel work: %.1f MB read+written, bound %.1f ms\n", bytes / 1e6, bound_ms);
   std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f\n", bench::median(per_pixel),
               bench::median(per_pixel) / bound_ms);
-  std::printf("normal filters (%.1f / %.1f px):  median %.1f ms\n", opt.diffuse_normal_sigma_px,
-              opt.specular_normal_sigma_px, bench::median(filter));
+  std::printf("normal filters (widths chosen per take, %.2f / %.2f px):  median %.1f ms\n",
+              maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>(),
+              maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter));
   std::printf("motion check:                 median %.1f ms\n", bench::median(motion));
-  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target < 1000 ms)\n", bench::median(wall));
+  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)\n", bench::median(wall));
 
-  // With I/O: the take on disk, then reconstructTake (decode, compute, write EXR/PNG, rename).
+  // With I/O: the take on disk, then reconstructTake (decode, compute, write
+  // EXR/PNG, flush every file and the directories), alternated with the
+  // OpenCV path it replaced; frames in the page cache (as right after a
+  // capture) and, last, read from the disk (dropped from the cache first).
   fs::create_directories(fs::path(dir) / "frames/cam0");
   nlohmann::json m = {{"format", "polarig.take/1"}, {"take_id", "001-bench"}, {"leds", nlohmann::json::array()}};
   m["cameras"] = {{{"id", "cam0"}, {"width", width}, {"height", height}, {"bit_depth", 12}, {"black_level", 64},
@@ -197,22 +299,58 @@ int main(int argc, char** argv) {
                           {"frames", {{{"camera", "cam0"}, {"file", s.file}}}}});
   }
   std::ofstream(fs::path(dir) / "take.json") << m.dump();
-  std::vector<double> total, load, compute, write;
-  for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
+  ::sync();
+  std::vector<IoTimes> now_t, before_t, cold_t;
+  nlohmann::json chosen;
+  auto takeOnce = [&](std::vector<IoTimes>& into) -> bool {
     auto r = reconstructTake(dir, opt);
     if (!r) {
       std::fprintf(stderr, "reconstructTake: %s\n", r.error().message.c_str());
-      return 1;
+      return false;
     }
     const auto& t = r.value().metrics["cameras"]["cam0"]["timing_ms"];
-    total.push_back(r.value().seconds * 1000);
-    load.push_back(t["load"].get<double>());
-    compute.push_back(t["compute"].get<double>());
-    write.push_back(t["write"].get<double>());
+    into.push_back({r.value().seconds * 1000, t["load"].get<double>(), t["compute"].get<double>(),
+                    t["write"].get<double>()});
+    std::ifstream rj(fs::path(dir) / "recon/cam0/recon.json");
+    chosen = nlohmann::json::parse(rj, nullptr, false);
+    return true;
+  };
+  for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
+    auto b = openCvPath(dir, cam, shots, opt);
+    if (!b) {
+      std::fprintf(stderr, "OpenCV path failed\n");
+      return 1;
+    }
+    before_t.push_back(*b);
+    if (!takeOnce(now_t)) return 1;
   }
-  std::printf("reconstructTake with I/O:     median %.0f ms (decode 15 PGM %.0f, compute %.0f, write EXR (%s) + PNG + fsync %.0f)\n",
-              bench::median(total), bench::median(load), bench::median(compute), exr.c_str(), bench::median(write));
+  for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
+    dropFromCache(dir);
+    if (!takeOnce(cold_t)) return 1;
+  }
+  std::uintmax_t out_bytes = 0;
+  for (const auto& e : fs::directory_iterator(fs::path(dir) / "recon/cam0")) out_bytes += e.file_size();
+  auto row = [](const char* name, const std::vector<IoTimes>& v) {
+    std::vector<double> tot, load, comp, wr;
+    for (const IoTimes& t : v) {
+      tot.push_back(t.total);
+      load.push_back(t.load);
+      comp.push_back(t.compute);
+      wr.push_back(t.write);
+    }
+    std::printf("%-44s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync %5.0f)\n", name,
+                bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr));
+    return bench::median(tot);
+  };
+  const double before_ms = row("before: OpenCV path, EXR zip", before_t);
+  const double now_ms = row(("reconstructTake, EXR " + exr + ", frames cached").c_str(), now_t);
+  const double cold_ms = row(("reconstructTake, EXR " + exr + ", frames from disk").c_str(), cold_t);
+  std::printf("end to end ratio before / now: %.2f; outputs %.1f MB; filters chosen %.2f / %.2f px\n",
+              before_ms / now_ms, out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),
+              chosen.at("parameters").value("specular_normal_sigma_px", -1.0));
   fs::remove_all(dir);
-  std::printf("result: %s\n", bench::median(wall) < 1000 ? "within target" : "OUTSIDE target");
+  std::printf("result: compute %s (target <= 300 ms), end to end %s (target <= 1500 ms; frames from disk %s)\n",
+              bench::median(wall) <= 300 ? "within target" : "OUTSIDE target",
+              now_ms <= 1500 ? "within target" : "OUTSIDE target", cold_ms <= 1500 ? "within" : "outside");
   return 0;
 }

@@ -19,6 +19,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/common/files.h"
+#include "map_io.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::reconstruction {
@@ -29,16 +30,6 @@ using nlohmann::json;
 
 double nowMs() {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
-}
-
-// OpenCV 4.6 reads and writes EXR only when this is set; it is read once, on
-// first use, so set it before any EXR call unless the user chose otherwise.
-void enableOpenExr() {
-  static const bool once = [] {
-    setenv("OPENCV_IO_ENABLE_OPENEXR", "1", 0);
-    return true;
-  }();
-  (void)once;
 }
 
 Error badManifest(const std::string& msg) { return paramError("take.json", "bad_manifest", "take.json: " + msg); }
@@ -214,6 +205,10 @@ Result<TakeInputs> readTake(const fs::path& dir, const ReconOptions& opt) {
 
 Result<cv::Mat> loadFrame(const fs::path& dir, const std::string& file) {
   cv::Mat m;
+  bool handled = false;
+  auto pgm = detail::readPgm(dir / file, file, handled);
+  if (!pgm) return std::move(pgm).error();
+  if (handled) return std::move(pgm).value();
   try {
     m = cv::imread((dir / file).string(), cv::IMREAD_UNCHANGED);
   } catch (const cv::Exception& e) {
@@ -228,15 +223,17 @@ Result<cv::Mat> loadFrame(const fs::path& dir, const std::string& file) {
   return m;
 }
 
-Status writeImage(const fs::path& path, const cv::Mat& m, const std::vector<int>& flags = {}) {
+// PNG into the camera's temporary directory (renamed into place whole, so
+// the file needs no temporary name of its own), flushed to disk.
+Status writePng(const fs::path& path, const cv::Mat& m) {
   std::vector<uchar> buf;
   try {
-    if (!cv::imencode(path.extension().string(), m, buf, flags))
+    if (!cv::imencode(".png", m, buf))
       return makeError(ErrorCode::Storage, "encode_failed", path.filename().string() + ": cannot encode");
   } catch (const cv::Exception& e) {
     return makeError(ErrorCode::Storage, "encode_failed", path.filename().string() + ": cannot encode: " + e.what());
   }
-  return writeFileAtomic(path, std::string_view(reinterpret_cast<const char*>(buf.data()), buf.size()), true);
+  return detail::writeSynced(path, std::string_view(reinterpret_cast<const char*>(buf.data()), buf.size()));
 }
 
 cv::Mat downscale(const cv::Mat& m, int max_width) {
@@ -310,61 +307,51 @@ Result<fs::path> makeTempDir(const fs::path& recon, const std::string& camera) {
   return fs::path(tmpl);
 }
 
-Result<int> exrCompression(const std::string& name) {
-  static const std::pair<const char*, int> kTable[] = {{"none", cv::IMWRITE_EXR_COMPRESSION_NO},
-                                                       {"rle", cv::IMWRITE_EXR_COMPRESSION_RLE},
-                                                       {"zips", cv::IMWRITE_EXR_COMPRESSION_ZIPS},
-                                                       {"zip", cv::IMWRITE_EXR_COMPRESSION_ZIP},
-                                                       {"piz", cv::IMWRITE_EXR_COMPRESSION_PIZ}};
-  for (const auto& [n, v] : kTable)
-    if (name == n) return v;
-  return paramError("exr_compression", "bad_value",
-                    "exr_compression \"" + name + "\" is not one of none, rle, zips, zip, piz");
-}
-
-// Writes one camera's maps into `dir` (a fresh temporary directory). The
-// files are independent: encoded on `threads` threads (EXR encoding of a
-// 12 MP float map takes about a second).
+// Writes one camera's maps into `dir` (a fresh temporary directory), every
+// file flushed to disk, then the directory. The files are independent jobs on
+// `threads` threads, largest first (the two normal maps, 144 MB each at
+// 12 MP, take most of the time; the previews and the sheet fill the gaps).
 Result<json> writeCamera(const fs::path& dir, const CameraMaps& maps, const std::vector<ShotFrame>& shots,
                          const CameraInfo& cam, const ReconOptions& opt, json info) {
-  enableOpenExr();
-  auto comp = exrCompression(opt.exr_compression);
+  auto comp = detail::exrCompressionId(opt.exr_compression);
   if (!comp) return std::move(comp).error();
-  const std::vector<int> exr{cv::IMWRITE_EXR_TYPE, cv::IMWRITE_EXR_TYPE_FLOAT, cv::IMWRITE_EXR_COMPRESSION,
-                             comp.value()};
   struct Job {
     std::string key, name;
-    std::function<cv::Mat()> image;
-    std::vector<int> flags;
+    std::function<Status(const fs::path&)> write;
   };
   std::vector<Job> jobs;
   const std::pair<const char*, const cv::Mat*> exrs[] = {{"normal_diffuse", &maps.normal_diffuse},
                                                          {"normal_specular", &maps.normal_specular},
                                                          {"albedo_diffuse", &maps.albedo_diffuse},
-                                                         {"albedo_specular", &maps.albedo_specular}};
+                                                         {"albedo_specular", &maps.albedo_specular},
+                                                         {"specular_exponent", &maps.specular_exponent}};
+  const int compression = comp.value();
   for (const auto& [key, mat] : exrs) {
     if (mat->empty()) continue;
     const cv::Mat* m = mat;
-    jobs.push_back({key, std::string(key) + ".exr", [m] { return *m; }, exr});
+    jobs.push_back({key, std::string(key) + ".exr",
+                    [m, compression](const fs::path& p) { return detail::writeExrFloat(p, *m, compression); }});
   }
-  jobs.push_back({"mask", "mask.png", [&] { return maps.mask; }, {}});
+  jobs.push_back({"mask", "mask.png", [&](const fs::path& p) { return writePng(p, maps.mask); }});
   if (opt.previews) {
     const int mw = std::max(16, opt.preview_max_width);
     for (const auto& [key, mat] : exrs) {
       if (mat->empty()) continue;
       const cv::Mat* m = mat;
-      jobs.push_back({std::string(key) + "_preview", std::string(key) + ".png", [m, &maps, mw] {
-                        return m->channels() == 3 ? normalPreview(*m, maps.mask, mw) : albedoPreview(*m, maps.mask, mw);
-                      }, {}});
+      jobs.push_back({std::string(key) + "_preview", std::string(key) + ".png", [m, &maps, mw](const fs::path& p) {
+                        return writePng(p, m->channels() == 3 ? normalPreview(*m, maps.mask, mw)
+                                                              : albedoPreview(*m, maps.mask, mw));
+                      }});
     }
-    jobs.push_back({"contact_sheet", "contact_sheet.png", [&] { return contactSheet(shots, cam); }, {}});
+    jobs.push_back({"contact_sheet", "contact_sheet.png",
+                    [&](const fs::path& p) { return writePng(p, contactSheet(shots, cam)); }});
   }
   std::vector<std::optional<Error>> errors(jobs.size());
   std::atomic<std::size_t> next{0};
   auto work = [&] {
     for (std::size_t i; (i = next.fetch_add(1)) < jobs.size();) {
       try {
-        Status st = writeImage(dir / jobs[i].name, jobs[i].image(), jobs[i].flags);
+        Status st = jobs[i].write(dir / jobs[i].name);
         if (!st) errors[i] = std::move(st).error();
       } catch (const cv::Exception& e) {
         errors[i] = makeError(ErrorCode::Internal, "encode_failed", jobs[i].name + ": " + e.what());
@@ -382,7 +369,7 @@ Result<json> writeCamera(const fs::path& dir, const CameraMaps& maps, const std:
   files["recon"] = "recon.json";
   info["outputs"] = files;
   info["parameters"]["exr_compression"] = opt.exr_compression;
-  if (Status st = writeFileAtomic(dir / "recon.json", info.dump(2) + "\n", true); !st) return std::move(st).error();
+  if (Status st = detail::writeSynced(dir / "recon.json", info.dump(2) + "\n"); !st) return std::move(st).error();
   if (Status st = syncDirectory(dir); !st) return std::move(st).error();
   return files;
 }
@@ -463,7 +450,7 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
   outcome.metrics = {{"cameras", json::object()}, {"retake_advised", false}, {"reasons", json::array()},
                      {"motion_score", nullptr}};
   const int threads = std::max(1, opt.threads);
-  if (auto comp = exrCompression(opt.exr_compression); !comp) return std::move(comp).error();
+  if (auto comp = detail::exrCompressionId(opt.exr_compression); !comp) return std::move(comp).error();
   CameraMaps maps_buf;
   auto cancelled = [&]() -> std::optional<Error> {
     if (opt.cancel && opt.cancel->load())
