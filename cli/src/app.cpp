@@ -490,22 +490,22 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   auto* recon_cam_opt = recon->add_option("--camera", recon_camera, "only this camera");
   recon->add_option("--threads", recon_threads, "threads for the per-pixel work (default 2)")
       ->check(CLI::PositiveNumber);
-  const reconstruction::ReconOptions recon_defaults;
-  double recon_sigma_d = recon_defaults.diffuse_normal_sigma_px;
-  double recon_sigma_s = recon_defaults.specular_normal_sigma_px;
-  recon->add_option("--diffuse-sigma", recon_sigma_d, "Gaussian filter of the diffuse normals, pixels (0: off)")
-      ->check(CLI::Range(0.0, 20.0))
-      ->capture_default_str();
-  recon->add_option("--specular-sigma", recon_sigma_s, "Gaussian filter of the specular normals, pixels (0: off)")
-      ->check(CLI::Range(0.0, 20.0))
-      ->capture_default_str();
-  recon->callback([&, recon_cam_opt] {
-    action = [&, recon_cam_opt](Context& ctx) {
+  double recon_sigma_d = 0, recon_sigma_s = 0;
+  auto* recon_sd_opt =
+      recon->add_option("--diffuse-sigma", recon_sigma_d,
+                        "Gaussian filter of the diffuse normals, pixels (0: off; default: chosen per take)")
+          ->check(CLI::Range(0.0, 20.0));
+  auto* recon_ss_opt =
+      recon->add_option("--specular-sigma", recon_sigma_s,
+                        "Gaussian filter of the specular normals, pixels (0: off; default: chosen per take)")
+          ->check(CLI::Range(0.0, 20.0));
+  recon->callback([&, recon_cam_opt, recon_sd_opt, recon_ss_opt] {
+    action = [&, recon_cam_opt, recon_sd_opt, recon_ss_opt](Context& ctx) {
       reconstruction::ReconOptions o;
       if (recon_cam_opt->count()) o.camera = recon_camera;
       o.threads = recon_threads;
-      o.diffuse_normal_sigma_px = recon_sigma_d;
-      o.specular_normal_sigma_px = recon_sigma_s;
+      if (recon_sd_opt->count()) o.diffuse_normal_sigma_px = recon_sigma_d;
+      if (recon_ss_opt->count()) o.specular_normal_sigma_px = recon_sigma_s;
       auto r = reconstruction::reconstructTake(recon_dir, o);
       if (!r) {
         // One line naming the file or shot; bad input is exit status 2.

@@ -15,6 +15,8 @@
 
 #include <opencv2/imgproc.hpp>
 
+#include "adaptive_filter.h"
+#include "specular_exponent.h"
 #include "plan.h"
 #include "polarig/reconstruction/reconstruct.h"
 
@@ -67,6 +69,12 @@ struct Params {
   // Filtered normals: runBand stores the unnormalised vectors (zero where
   // invalid) and finishNormals() normalises after the spatial filter.
   bool defer_diffuse = false, defer_specular = false;
+  // Specular exponent: per-pixel moments (specular_exponent.h). The noise
+  // variances of the numerators and of S_full as linear combinations of the
+  // buffers (photons) plus constants (read and dark noise).
+  bool exponent = false;
+  Lin var_num, var_full;
+  float var_num_const = 0, var_full_const = 0;
   // View ray in the rig frame for pixel (x, y): dir = x * ax + b(y).
   double rt[9];  // R^T row-major
   double fx = 1, fy = 1, cx = 0, cy = 0;
@@ -102,6 +110,10 @@ struct Outputs {
   float* ad = nullptr;
   float* as = nullptr;
   std::uint8_t* mask = nullptr;
+  // When Params::exponent: this thread's block sums (specular_exponent.h),
+  // kExponentBlock x kExponentBlock pixels per block, 4 floats per block.
+  float* moments = nullptr;
+  std::size_t moments_stride = 0;  // floats per block row
   std::size_t stride3 = 0, stride1 = 0;  // floats per row; mask bytes per row == stride1
 };
 
@@ -123,7 +135,7 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
                float black, const Params& p, const Outputs& o, int width, std::uint16_t maxv, int y0, int y1) {
   const int nb = static_cast<int>(plan.bufs.size());
   // Scratch: one block, carved into arrays of kChunk floats.
-  const int kArrays = nb + 12;
+  const int kArrays = nb + 14;
   std::vector<float> scratch(static_cast<std::size_t>(kArrays) * kChunk);
   std::vector<float*> bufs(static_cast<std::size_t>(nb));
   for (int k = 0; k < nb; ++k) bufs[static_cast<std::size_t>(k)] = scratch.data() + static_cast<std::size_t>(k) * kChunk;
@@ -139,6 +151,8 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
   float* sz = extra + 8 * kChunk;
   float* pmin = extra + 9 * kChunk;
   float* okf = extra + 10 * kChunk;
+  float* vnum = extra + 11 * kChunk;
+  float* vfull = extra + 12 * kChunk;
   std::vector<std::uint8_t> flags_v(kChunk), sat_v(kChunk);
   std::uint8_t* __restrict flags = flags_v.data();
   std::uint8_t* __restrict sat = sat_v.data();
@@ -243,6 +257,23 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
         float* __restrict qy = sy;
         float* __restrict qz = sz;
         const float* __restrict s_full = sf;
+        if (p.exponent) {
+          linComb(vnum, p.var_num, bufs.data(), n);
+          linComb(vfull, p.var_full, bufs.data(), n);
+          for (int i = 0; i < n; ++i) {
+            vnum[i] = vnum[i] * inv_epd + p.var_num_const;  // tr C
+            vfull[i] = vfull[i] * inv_epd + p.var_full_const;  // var S_full
+          }
+          // Block sums (x0 is a multiple of the block, kChunk too).
+          float* __restrict mo = o.moments + static_cast<std::size_t>(y / detail::kExponentBlock) * o.moments_stride;
+          for (int i = 0; i < n; ++i) {
+            float* __restrict b = mo + 4 * static_cast<std::size_t>((x0 + i) / detail::kExponentBlock);
+            b[0] += okf[i] * (qx[i] * qx[i] + qy[i] * qy[i] + qz[i] * qz[i] - vnum[i]);
+            b[1] += okf[i] * (s_full[i] * s_full[i] - vfull[i]);
+            b[2] += okf[i] * vnum[i];
+            b[3] += okf[i];
+          }
+        }
         if (p.defer_specular) {
           for (int i = 0; i < n; ++i) {
             qx[i] *= okf[i];
@@ -367,17 +398,30 @@ double median(std::vector<float>& v) {
   return *mid;
 }
 
-// Read noise from the dark frame: MAD of horizontal neighbour differences
-// (robust to the scene and to hot pixels), / sqrt(2) for the difference.
+// Read noise from the dark frame: the variance of horizontal neighbour
+// differences / 2, over differences within 5 sigma of a first, robust
+// estimate (1.4826 MAD), so hot pixels do not count. The MAD alone is not
+// enough: on integer DN it is quantised (at 2.65 DN it said 3.1, and the
+// normal filter's risk estimate then saw 6 % more noise than there was).
 double darkNoise(const cv::Mat& dark) {
   std::vector<float> d;
   d.reserve(static_cast<std::size_t>(dark.rows / 8 + 1) * static_cast<std::size_t>(dark.cols));
   for (int y = 0; y < dark.rows; y += 8) {
     const std::uint16_t* r = dark.ptr<std::uint16_t>(y);
-    for (int x = 0; x + 1 < dark.cols; x += 2)
-      d.push_back(std::abs(static_cast<float>(r[x + 1]) - static_cast<float>(r[x])));
+    for (int x = 0; x + 1 < dark.cols; x += 2) d.push_back(static_cast<float>(r[x + 1]) - static_cast<float>(r[x]));
   }
-  return 1.4826 * median(d) / std::sqrt(2.0);
+  std::vector<float> a(d.size());
+  for (std::size_t i = 0; i < d.size(); ++i) a[i] = std::abs(d[i]);
+  const double robust = 1.4826 * median(a);
+  const double cut = 5 * robust + 1;  // + 1 DN: a MAD of 0 on a nearly noiseless frame keeps its +-1 steps
+  double sum = 0;
+  std::size_t n = 0;
+  for (float v : d)
+    if (std::abs(v) <= cut) {
+      sum += static_cast<double>(v) * v;
+      ++n;
+    }
+  return n ? std::sqrt(sum / static_cast<double>(n) / 2.0) : 0.0;
 }
 
 // Ambient when there is no dark shot: the common level of background pixels
@@ -545,8 +589,52 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   p.fy = cam.fy;
   p.cx = cam.cx;
   p.cy = cam.cy;
-  p.defer_diffuse = opt.diffuse_normal_sigma_px > 0;
-  p.defer_specular = opt.specular_normal_sigma_px > 0;
+  // Unset widths are chosen from the data (adaptive_filter.h), which needs
+  // the unnormalised vectors too. A pre-filter of the shots makes the noise
+  // correlated between pixels, which the risk estimate does not model: then
+  // the fixed widths of before the estimate (1.0 / 1.5 px) apply.
+  const bool prefiltered = opt.smooth_sigma_px > 0;
+  const std::optional<double> fixed_d =
+      opt.diffuse_normal_sigma_px ? opt.diffuse_normal_sigma_px : (prefiltered ? std::optional(1.0) : std::nullopt);
+  const std::optional<double> fixed_s =
+      opt.specular_normal_sigma_px ? opt.specular_normal_sigma_px : (prefiltered ? std::optional(1.5) : std::nullopt);
+  p.defer_diffuse = !fixed_d || *fixed_d > 0;
+  p.defer_specular = !fixed_s || *fixed_s > 0;
+
+  // The exponent's noise terms: var(sum_k c_k (I_k - D)) = sum_k c_k^2 var_k
+  // + (sum_k c_k)^2 var_D, var_k = value_k / electrons_per_dn + read_var.
+  const bool want_exponent = plan.specular && opt.specular_exponent;
+  auto perBuffer = [&](const Lin& lin) {
+    std::vector<double> c(plan.bufs.size(), 0.0);
+    for (const auto& t : lin) c[static_cast<std::size_t>(t.buf)] += t.c;
+    return c;
+  };
+  double var_num_read = 0, var_num_dark = 0, var_full_read = 0, var_full_dark = 0;
+  if (want_exponent) {
+    std::vector<double> d(plan.bufs.size(), 0.0);
+    for (const Lin& lin : plan.specular_num) {
+      const std::vector<double> c = perBuffer(lin);
+      double sum = 0;
+      for (std::size_t k = 0; k < c.size(); ++k) {
+        d[k] += c[k] * c[k];
+        sum += c[k];
+      }
+      var_num_dark += sum * sum;
+    }
+    for (std::size_t k = 0; k < d.size(); ++k) {
+      if (d[k] != 0) p.var_num.push_back({static_cast<int>(k), static_cast<float>(d[k])});
+      var_num_read += d[k];
+    }
+    const std::vector<double> cf = perBuffer(plan.specular_full);
+    double sum = 0;
+    for (std::size_t k = 0; k < cf.size(); ++k) {
+      if (cf[k] != 0) p.var_full.push_back({static_cast<int>(k), static_cast<float>(cf[k] * cf[k])});
+      var_full_read += cf[k] * cf[k];
+      sum += cf[k];
+    }
+    var_full_dark = sum * sum;
+    p.exponent = true;
+  }
 
   double ambient = 0;
   std::string ambient_source = "dark frame";
@@ -589,20 +677,66 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   o.mask = maps.mask.ptr<std::uint8_t>();
   o.stride3 = 3 * static_cast<std::size_t>(w);
   o.stride1 = static_cast<std::size_t>(w);
+  if (p.exponent) {
+    const float read_var = dark ? static_cast<float>(rn * rn) : p.rn2;
+    const float dark_var = dark ? static_cast<float>(rn * rn) : 0.0f;
+    p.var_num_const = static_cast<float>(read_var * var_num_read + dark_var * var_num_dark);
+    p.var_full_const = static_cast<float>(read_var * var_full_read + dark_var * var_full_dark);
+  }
+  // One set of block sums per thread (bands share the blocks at their edges).
+  const int threads_used = std::clamp(std::max(1, opt.threads), 1, std::max(1, h));
+  const cv::Size blocks((w + detail::kExponentBlock - 1) / detail::kExponentBlock,
+                        (h + detail::kExponentBlock - 1) / detail::kExponentBlock);
+  std::vector<cv::Mat> block_sums(p.exponent ? static_cast<std::size_t>(threads_used) : 0);
+  for (cv::Mat& b : block_sums) b = cv::Mat(blocks, CV_32FC4, cv::Scalar::all(0));
 
   const int threads = std::max(1, opt.threads);
   std::vector<Counts> counts(static_cast<std::size_t>(threads));
   const float black = static_cast<float>(cam.black_level + ambient);
   parallelRows(h, threads, [&](int t, int y0, int y1) {
-    counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, o, w, maxv, y0, y1);
+    Outputs mine = o;
+    if (p.exponent) {
+      mine.moments = block_sums[static_cast<std::size_t>(t)].ptr<float>();
+      mine.moments_stride = 4 * static_cast<std::size_t>(blocks.width);
+    }
+    counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, mine, w, maxv, y0, y1);
   });
+  for (std::size_t t = 1; t < block_sums.size(); ++t) block_sums[0] += block_sums[t];
   const double t_filter = nowMs();
-  if (diffuse && p.defer_diffuse)
-    finishNormals(maps.normal_diffuse, maps.filter_scratch, maps.mask, opt.diffuse_normal_sigma_px, false, p,
-                  threads);
+  detail::NoiseModel noise;
+  noise.images = &images;
+  noise.dark = dark;
+  noise.offset = black;
+  noise.inv_epd = p.inv_epd;
+  noise.read_var = dark ? static_cast<float>(rn * rn) : p.rn2;
+  json filters = json::object();
+  auto filterMap = [&](const char* name, cv::Mat& vectors, const std::array<Lin, 3>& num,
+                       const std::optional<double>& fixed, bool half_vector) {
+    double sigma = fixed ? *fixed : 0.0;
+    if (fixed) {
+      filters[name] = {{"method", "fixed"}, {"sigma_px", sigma}};
+      if (prefiltered && !(half_vector ? opt.specular_normal_sigma_px : opt.diffuse_normal_sigma_px))
+        filters[name]["note"] = "smooth_sigma_px set: noise correlated between pixels, width not estimated";
+    } else {
+      detail::WidthChoice c = detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads);
+      sigma = c.sigma_px;
+      filters[name] = std::move(c.info);
+    }
+    finishNormals(vectors, maps.filter_scratch, maps.mask, sigma, half_vector, p, threads);
+    return sigma;
+  };
+  double sigma_d = 0, sigma_s = 0;
+  if (diffuse && p.defer_diffuse) sigma_d = filterMap("diffuse", maps.normal_diffuse, plan.diffuse_num, fixed_d, false);
+  else if (diffuse) filters["diffuse"] = {{"method", "fixed"}, {"sigma_px", 0}};
   if (plan.specular && p.defer_specular)
-    finishNormals(maps.normal_specular, maps.filter_scratch, maps.mask, opt.specular_normal_sigma_px, true, p,
-                  threads);
+    sigma_s = filterMap("specular", maps.normal_specular, plan.specular_num, fixed_s, true);
+  else if (plan.specular) filters["specular"] = {{"method", "fixed"}, {"sigma_px", 0}};
+  json exponent_info;
+  if (p.exponent) {
+    exponent_info = detail::estimateExponent(block_sums[0], maps.mask, maps.specular_exponent);
+  } else {
+    maps.specular_exponent.release();
+  }
   const double t1 = nowMs();
   Counts c;
   for (const Counts& x : counts) {
@@ -646,8 +780,9 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                {"parameters",
                 {{"noise_k", opt.noise_k},
                  {"smooth_sigma_px", opt.smooth_sigma_px},
-                 {"diffuse_normal_sigma_px", opt.diffuse_normal_sigma_px},
-                 {"specular_normal_sigma_px", opt.specular_normal_sigma_px},
+                 {"diffuse_normal_sigma_px", sigma_d},
+                 {"specular_normal_sigma_px", sigma_s},
+                 {"normal_filters", filters},
                  {"min_signal", opt.min_signal},
                  {"min_signal_dn", p.min_signal},
                  {"electrons_per_dn", opt.electrons_per_dn},
@@ -663,6 +798,13 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                  {"threads", threads}}},
                {"metrics", metrics},
                {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter}, {"motion_ms", t2 - t1}}}};
+  if (p.exponent) {
+    maps.info["methods"]["specular_exponent"] = exponent_info;
+  } else if (plan.specular) {
+    maps.info["skipped"]["specular_exponent"] = "turned off (ReconOptions::specular_exponent)";
+  } else {
+    maps.info["skipped"]["specular_exponent"] = "no specular maps";
+  }
   return {};
 }
 

@@ -1,8 +1,15 @@
 polarig_add_test(reconstruction_tests
-  SOURCES analytic_test.cpp take_test.cpp
+  SOURCES analytic_test.cpp map_io_test.cpp take_test.cpp
   LIBS polarig_reconstruction opencv_core opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json)
 target_compile_definitions(reconstruction_tests PRIVATE POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>")
 add_dependencies(reconstruction_tests polarig)
+
+# The adaptive normal filter against the sim's head and sensor, in process
+# (small crops, about 10 s in all; label accuracy).
+polarig_add_test(reconstruction_filter_tests
+  SOURCES adaptive_filter_test.cpp
+  LIBS polarig_reconstruction polarig_sim opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json
+  LABELS accuracy)
 
 # End to end against the simulator through the real daemon (label sim,
 # RUN_SERIAL like tests/sim: it starts its own polarigd).

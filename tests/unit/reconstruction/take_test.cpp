@@ -62,7 +62,8 @@ TEST_F(TakeDir, WritesEveryOutput) {
     const fs::path d = take_ / "recon" / cam;
     for (const char* f : {"normal_diffuse.exr", "normal_specular.exr", "albedo_diffuse.exr", "albedo_specular.exr",
                           "mask.png", "normal_diffuse.png", "normal_specular.png", "albedo_diffuse.png",
-                          "albedo_specular.png", "contact_sheet.png", "recon.json"})
+                          "albedo_specular.png", "contact_sheet.png", "recon.json", "specular_exponent.exr",
+                          "specular_exponent.png"})
       EXPECT_TRUE(fs::exists(d / f)) << d / f;
     const cv::Mat n = readExr(d / "normal_diffuse.exr");
     ASSERT_EQ(n.type(), CV_32FC3);
@@ -77,6 +78,11 @@ TEST_F(TakeDir, WritesEveryOutput) {
     EXPECT_EQ(rj["inputs"].size(), 15u);
     EXPECT_TRUE(rj["metrics"].contains("valid_fraction"));
     EXPECT_TRUE(rj["metrics"]["motion"]["score"].is_number());
+    // The filter widths were chosen from the data, and say so.
+    EXPECT_EQ(rj["parameters"]["normal_filters"]["diffuse"]["method"], "sure") << rj["parameters"].dump();
+    EXPECT_TRUE(rj["parameters"]["normal_filters"]["specular"]["estimated_rms_deg"].is_number());
+    EXPECT_EQ(rj["parameters"]["exr_compression"], "rle");
+    EXPECT_EQ(readExr(d / "specular_exponent.exr").type(), CV_32FC1);
     EXPECT_EQ(r.value().outputs[cam]["dir"], d.string());
   }
   EXPECT_FALSE(r.value().metrics["retake_advised"].get<bool>());

@@ -37,11 +37,20 @@ struct ReconOptions {
   bool previews = true;                  // PNG previews and the contact sheet
   int preview_max_width = 1024;          // previews are downscaled to at most this width
   double smooth_sigma_px = 0;            // >0: Gaussian pre-filter of every shot (trades detail for noise)
-  // >0: Gaussian filter of the normal vectors before normalisation (albedo
-  // maps stay unfiltered). Defaults: docs/reconstruction.md "Denoising".
-  double diffuse_normal_sigma_px = 1.0;
-  double specular_normal_sigma_px = 1.5;
-  std::string exr_compression = "zip";   // lossless: "none", "rle", "zips", "zip", "piz"
+  // The Gaussian filter of the normal vectors before normalisation (albedo
+  // maps stay unfiltered). Unset (the default): its width is chosen per take
+  // and per map from the data and the noise model (Stein's unbiased risk
+  // estimate over widths 0-4 px); set: that width, 0 turns the filter off.
+  // docs/reconstruction.md "Denoising".
+  std::optional<double> diffuse_normal_sigma_px;
+  std::optional<double> specular_normal_sigma_px;
+  // The Phong exponent map from the gradient shots (specular_exponent.exr),
+  // where the specular signal allows (docs/reconstruction.md).
+  bool specular_exponent = true;
+  // Lossless OpenEXR codec of the maps: "rle" (default: as small as "zip"
+  // on float32 normals, several times faster), "none", "zips", "zip", "piz".
+  // docs/session-format.md "Reconstruction outputs".
+  std::string exr_compression = "rle";
   // Set by another thread to stop reconstructTake at its next step (between
   // cameras and around each camera's compute and write): it then returns
   // NotAllowed "cancelled" and leaves recon/ as it was.
@@ -81,6 +90,8 @@ struct CameraMaps {
   cv::Mat albedo_diffuse;
   cv::Mat albedo_specular;
   cv::Mat mask;  // CV_8UC1, 255 valid
+  // CV_32FC1 Phong exponent m, 0 where not estimated; empty without specular maps.
+  cv::Mat specular_exponent;
   cv::Mat filter_scratch;  // working memory of the normal filters, kept for reuse (not an output)
   // {"methods": {...}, "skipped": {...}, "parameters": {...}, "metrics": {...},
   //  "timing": {"compute_ms"}}; metrics hold valid_fraction, saturated_fraction,

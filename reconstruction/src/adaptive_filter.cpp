@@ -1,0 +1,221 @@
+// See adaptive_filter.h.
+#include "adaptive_filter.h"
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <thread>
+
+#include <opencv2/imgproc.hpp>
+
+namespace polarig::reconstruction::detail {
+namespace {
+
+using nlohmann::json;
+
+// The family of widths, px. 0 (no filter) costs nothing; the wide end is
+// for nearly flat, dim takes (a 6 px Gaussian erases 1-2 mm relief at skin
+// resolution, and the estimate chooses it only where there is none).
+constexpr double kFamily[] = {0, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0};
+// The local direction u and length L come from the family's widest
+// Gaussian (one pixel's own noise barely moves it). Measured: a 2 px smooth
+// instead chose narrower widths on flat takes (8-shot, 0.5 deg relief: 1.16x
+// the best error against 1.09x).
+constexpr int kTile = 48;               // evaluated core of a tile, px
+constexpr double kEvalPixels = 131072;  // about this many pixels are evaluated per map
+
+struct Sums {
+  std::vector<double> risk;  // per candidate: sum w (|P (y - f_s)|^2 + (2 h0 / m_s - 1) tr(P C))
+  double trace = 0;          // sum w tr(P C): the unfiltered risk
+  double pixels = 0;
+};
+
+double centreTap(double sigma) {
+  if (sigma <= 0) return 1;
+  const int r = kernelRadius(sigma);
+  const cv::Mat k = cv::getGaussianKernel(2 * r + 1, sigma, CV_64F);
+  return k.at<double>(r) * k.at<double>(r);
+}
+
+// 3x3 symmetric matrices as 6 numbers: xx, yy, zz, xy, xz, yz.
+using Sym = std::array<double, 6>;
+
+double quad(const Sym& m, const double* u) {
+  return m[0] * u[0] * u[0] + m[1] * u[1] * u[1] + m[2] * u[2] * u[2] +
+         2 * (m[3] * u[0] * u[1] + m[4] * u[0] * u[2] + m[5] * u[1] * u[2]);
+}
+
+}  // namespace
+
+int kernelRadius(double sigma_px) { return static_cast<int>(std::ceil(2.5 * sigma_px)); }
+
+WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::array<Lin, 3>& num,
+                        const NoiseModel& noise, double max_sigma_px, int threads) {
+  std::vector<double> family;
+  for (double s : kFamily)
+    if (s <= max_sigma_px + 1e-9) family.push_back(s);
+  const std::size_t nc = family.size();
+  const double wide = family.back() > 0 ? family.back() : 1.0;  // the direction u and the weights
+  const int pad = kernelRadius(wide);
+
+  // Noise covariance of the numerators: C = sum_k var_k M_k + var_dark M_dark,
+  // M_k = c_k c_k^T over the three components' coefficients of buffer k.
+  const std::size_t nb = noise.images->size();
+  std::vector<Sym> mk(nb, Sym{});
+  std::array<double, 3> csum{0, 0, 0};
+  for (int a = 0; a < 3; ++a)
+    for (const Term& t : num[static_cast<std::size_t>(a)]) csum[static_cast<std::size_t>(a)] += t.c;
+  for (std::size_t k = 0; k < nb; ++k) {
+    double c[3] = {0, 0, 0};
+    for (int a = 0; a < 3; ++a)
+      for (const Term& t : num[static_cast<std::size_t>(a)])
+        if (static_cast<std::size_t>(t.buf) == k) c[a] += t.c;
+    mk[k] = {c[0] * c[0], c[1] * c[1], c[2] * c[2], c[0] * c[1], c[0] * c[2], c[1] * c[2]};
+  }
+  const Sym md = {csum[0] * csum[0], csum[1] * csum[1], csum[2] * csum[2],
+                  csum[0] * csum[1], csum[0] * csum[2], csum[1] * csum[2]};
+  const double dark_var = noise.dark ? noise.read_var : 0.0;
+
+  // Tiles on a grid over the frame, spaced so about kEvalPixels are evaluated.
+  const double valid = cv::countNonZero(mask);
+  const double fraction = valid > 0 ? std::min(1.0, kEvalPixels / valid) : 1.0;
+  const int step = std::max(kTile, static_cast<int>(std::lround(kTile / std::sqrt(fraction))));
+  std::vector<cv::Rect> tiles;
+  const int ox = (vectors.cols % step) / 2, oy = (vectors.rows % step) / 2;
+  for (int y = oy; y < vectors.rows; y += step)
+    for (int x = ox; x < vectors.cols; x += step) {
+      const cv::Rect core = cv::Rect(x, y, kTile, kTile) & cv::Rect(0, 0, vectors.cols, vectors.rows);
+      if (core.area() > 0 && cv::countNonZero(mask(core)) > 0) tiles.push_back(core);
+    }
+  std::vector<double> h0(nc);
+  for (std::size_t c = 0; c < nc; ++c) h0[c] = centreTap(family[c]);
+
+  threads = std::clamp(threads, 1, std::max(1, static_cast<int>(tiles.size())));
+  std::vector<Sums> sums(static_cast<std::size_t>(threads));
+  std::atomic<std::size_t> next{0};
+  auto work = [&](int t) {
+    Sums& s = sums[static_cast<std::size_t>(t)];
+    s.risk.assign(nc, 0.0);
+    cv::Mat smooth, smooth_m, filtered, filtered_m, tile_m;
+    for (std::size_t i; (i = next.fetch_add(1)) < tiles.size();) {
+      const cv::Rect core = tiles[i];
+      const cv::Rect padded =
+          cv::Rect(core.x - pad, core.y - pad, core.width + 2 * pad, core.height + 2 * pad) &
+          cv::Rect(0, 0, vectors.cols, vectors.rows);
+      const cv::Rect inner(core.x - padded.x, core.y - padded.y, core.width, core.height);
+      const cv::Mat tile = vectors(padded);
+      mask(padded).convertTo(tile_m, CV_32F, 1.0 / 255);
+      const int r = kernelRadius(wide);
+      const cv::Size wk(2 * r + 1, 2 * r + 1);
+      cv::GaussianBlur(tile, smooth, wk, wide, wide, cv::BORDER_REPLICATE);
+      cv::GaussianBlur(tile_m, smooth_m, wk, wide, wide, cv::BORDER_REPLICATE);
+      // Per evaluated pixel (every valid one: the mask's edge counts, where a
+      // wide filter mixes in the far side of the limb): u (unit, from the
+      // wide smooth), w = 1 / L^2 with L the local mean length (normalised
+      // convolution), tr(P C) from the noise model.
+      struct Px {
+        int x, y;
+        double u[3], w, tr;
+      };
+      std::vector<Px> px;
+      for (int y = 0; y < core.height; ++y) {
+        const std::uint8_t* mrow = mask.ptr<std::uint8_t>(core.y + y) + core.x;
+        const float* sm = smooth.ptr<float>(inner.y + y) + 3 * inner.x;
+        const float* smm = smooth_m.ptr<float>(inner.y + y) + inner.x;
+        for (int x = 0; x < core.width; ++x) {
+          if (!mrow[x] || !(smm[x] > 0)) continue;
+          const double v[3] = {sm[3 * x + 2], sm[3 * x + 1], sm[3 * x + 0]};
+          const double l2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+          if (!(l2 > 0)) continue;
+          const double inv = 1.0 / std::sqrt(l2);
+          Px p{inner.x + x, inner.y + y, {v[0] * inv, v[1] * inv, v[2] * inv}, smm[x] * smm[x] / l2, 0};
+          const int gx = core.x + x, gy = core.y + y;
+          const double d = noise.dark ? noise.dark->at<std::uint16_t>(gy, gx) : noise.offset;
+          double tr = 0;
+          for (std::size_t k = 0; k < nb; ++k) {
+            const double value = (*noise.images)[k]->at<std::uint16_t>(gy, gx) - d;
+            const double var = std::max(value, 0.0) * noise.inv_epd + noise.read_var;
+            tr += var * (mk[k][0] + mk[k][1] + mk[k][2] - quad(mk[k], p.u));
+          }
+          p.tr = tr + dark_var * (md[0] + md[1] + md[2] - quad(md, p.u));
+          s.trace += p.w * p.tr;
+          s.pixels += 1;
+          px.push_back(p);
+        }
+      }
+      if (px.empty()) continue;
+      for (std::size_t c = 1; c < nc; ++c) {
+        const double sg = family[c];
+        const int rc = kernelRadius(sg);
+        const cv::Size kc(2 * rc + 1, 2 * rc + 1);
+        cv::GaussianBlur(tile, filtered, kc, sg, sg, cv::BORDER_REPLICATE);
+        cv::GaussianBlur(tile_m, filtered_m, kc, sg, sg, cv::BORDER_REPLICATE);
+        // f = H y / H m, linear in y (the mask is not noise): df_i/dy_i = h0 / m_i.
+        double acc = 0;
+        for (const Px& p : px) {
+          const float* yv = tile.ptr<float>(p.y) + 3 * p.x;
+          const float* fv = filtered.ptr<float>(p.y) + 3 * p.x;
+          const double ms = filtered_m.at<float>(p.y, p.x);
+          if (!(ms > 0)) continue;
+          const double e[3] = {yv[2] - fv[2] / ms, yv[1] - fv[1] / ms, yv[0] - fv[0] / ms};
+          const double along = e[0] * p.u[0] + e[1] * p.u[1] + e[2] * p.u[2];
+          acc += p.w * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - along * along + (2 * h0[c] / ms - 1) * p.tr);
+        }
+        s.risk[c] += acc;
+      }
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int t = 1; t < threads; ++t) pool.emplace_back(work, t);
+  work(0);
+  for (auto& th : pool) th.join();
+
+  Sums total;
+  total.risk.assign(nc, 0.0);
+  for (const Sums& s : sums) {
+    for (std::size_t c = 0; c < nc && c < s.risk.size(); ++c) total.risk[c] += s.risk[c];
+    total.trace += s.trace;
+    total.pixels += s.pixels;
+  }
+  total.risk[0] = total.trace;
+  WidthChoice out;
+  json cands = json::array();
+  if (total.pixels < 1) {
+    out.sigma_px = 0;
+    out.info = {{"method", "sure"}, {"sigma_px", 0}, {"evaluated_pixels", 0},
+                {"note", "no valid pixel to evaluate: unfiltered"}};
+    return out;
+  }
+  // Mean squared angle (radians^2) of the filtered vectors' direction.
+  std::vector<double> risk(nc);
+  for (std::size_t c = 0; c < nc; ++c) risk[c] = total.risk[c] / total.pixels;
+  const std::size_t best = static_cast<std::size_t>(std::min_element(risk.begin(), risk.end()) - risk.begin());
+  double sigma = family[best];
+  double best_risk = risk[best];
+  // A parabola through the minimum and its neighbours (uneven spacing).
+  if (best > 0 && best + 1 < nc) {
+    const double x0 = family[best - 1], x1 = family[best], x2 = family[best + 1];
+    const double y0 = risk[best - 1], y1 = risk[best], y2 = risk[best + 1];
+    const double d01 = (y1 - y0) / (x1 - x0), d12 = (y2 - y1) / (x2 - x1);
+    const double a = (d12 - d01) / (x2 - x0);
+    if (a > 0) {
+      const double b = d01 - a * (x0 + x1);
+      sigma = std::clamp(-b / (2 * a), x0, x2);
+      best_risk = std::max(0.0, y1 + d01 * (sigma - x1) + a * (sigma - x0) * (sigma - x1));
+      best_risk = std::min(best_risk, y1);
+    }
+  }
+  auto deg = [](double r2) { return std::sqrt(std::max(0.0, r2)) * 180.0 / M_PI; };
+  for (std::size_t c = 0; c < nc; ++c) cands.push_back({{"sigma_px", family[c]}, {"rms_deg", deg(risk[c])}});
+  out.sigma_px = sigma;
+  out.info = {{"method", "sure"},
+              {"sigma_px", sigma},
+              {"estimated_rms_deg", deg(best_risk)},
+              {"unfiltered_rms_deg", deg(risk[0])},
+              {"at_family_edge", best + 1 == nc && nc > 1},
+              {"evaluated_pixels", total.pixels},
+              {"candidates", cands}};
+  return out;
+}
+
+}  // namespace polarig::reconstruction::detail

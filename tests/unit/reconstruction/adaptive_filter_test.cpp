@@ -1,0 +1,254 @@
+// The normal filter's width chosen from the data (issue 11): on every take,
+// the default output (width estimated per take, no truth) must come within
+// 1.1x of the mean error of the best fixed width a sweep finds with the truth.
+// Takes are rendered here with the sim's own head and shading (polarig_sim's
+// HeadModel, CameraView, shade) and the sim's sensor model (photon noise at
+// electrons_per_dn, read noise, black level, 12 bit), on a 384x288 crop of the
+// sim rig's cam0 (0.34 mm per pixel; about 17 % background, which the 8-shot
+// take's ambient estimate needs), swept over exposure x relief x both gradient
+// protocols. Each case prints its figures (ctest -R AdaptiveFilter -V).
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <random>
+
+#include <opencv2/imgproc.hpp>
+
+#include "polarig/sim/scene.h"
+#include "sphere.h"
+
+namespace polarig::recontest {
+namespace {
+
+using reconstruction::CameraMaps;
+using reconstruction::ReconOptions;
+
+struct Case {
+  const char* protocol;  // "15" or "8"
+  double exposure;       // x the sim's default signal
+  double bump_deg;       // RMS tilt of the head's relief
+  double exponent = 40;  // Phong m
+};
+
+struct Rendered {
+  CameraInfo cam;
+  std::vector<ShotFrame> shots;
+  cv::Mat truth_normal, truth_mask;  // (z, y, x); 255 on the head
+  cv::Mat truth_ks;                  // specular albedo, CV_32FC1
+};
+
+// The sim rig's cam0 (config/rig.sim.json), cropped: principal point moved.
+drivers::CameraCalibration cam0Crop(int w, int h) {
+  drivers::CameraCalibration c;
+  c.width = w;
+  c.height = h;
+  c.fx = c.fy = 2900;
+  c.cx = 100;  // the crop's left edge 100 px left of the optical axis: the head's right edge is inside
+  c.cy = (h - 1) / 2.0;
+  c.rotation = {0.984807753012, 0, 0.173648177667, 0, -1, 0, 0.173648177667, 0, -0.984807753012};
+  c.translation = {0, 0, 1};
+  return c;
+}
+
+Rendered render(const Case& k, unsigned seed) {
+  const std::vector<ShotDef> defs = std::string(k.protocol) == "15" ? protocol15() : protocol8();
+  sim::HeadParams hp;
+  hp.bump_deg = k.bump_deg;
+  hp.specular_exponent = k.exponent;
+  const sim::HeadModel head(hp);
+  const drivers::CameraCalibration cal = cam0Crop(384, 288);
+  const sim::CameraView view = sim::CameraView::build(head, cal);
+  Rendered r;
+  CameraInfo& cam = r.cam;
+  cam.id = "cam0";
+  cam.width = cal.width;
+  cam.height = cal.height;
+  cam.bit_depth = 12;
+  cam.black_level = 64;
+  cam.fx = cal.fx;
+  cam.fy = cal.fy;
+  cam.cx = cal.cx;
+  cam.cy = cal.cy;
+  cam.rotation = cal.rotation;
+  cam.translation = cal.translation;
+  r.truth_normal = cv::Mat(cal.height, cal.width, CV_32FC3, cv::Scalar::all(0));
+  r.truth_mask = cv::Mat(cal.height, cal.width, CV_8UC1, cv::Scalar::all(0));
+  r.truth_ks = cv::Mat(cal.height, cal.width, CV_32FC1, cv::Scalar::all(0));
+  for (std::size_t i = 0; i < view.size(); ++i) {
+    const int y = static_cast<int>(view.pixel[i]) / cal.width, x = static_cast<int>(view.pixel[i]) % cal.width;
+    r.truth_normal.at<cv::Vec3f>(y, x) = {view.nz[i], view.ny[i], view.nx[i]};
+    r.truth_mask.at<std::uint8_t>(y, x) = 255;
+    r.truth_ks.at<float>(y, x) = view.specular[i];
+  }
+  // The sim's sensor (sim/README.md "Sensor"): scale 1.2 (4095 - 64) DN per
+  // unit radiance x exposure, ambient 0.01, 4 e-/DN, 2 DN read noise.
+  const double g = 1.2 * (4095 - 64) * k.exposure, ambient = 0.01;
+  std::mt19937 rng(seed);
+  std::normal_distribution<double> unit(0, 1);
+  for (std::size_t s = 0; s < defs.size(); ++s) {
+    const Pattern pat = parsePattern(defs[s].pattern, 0).value();
+    const bool parallel = defs[s].polarization == "parallel";
+    const sim::Shading sh = sim::shade(view, pat, {}, hp);
+    cv::Mat radiance(cal.height, cal.width, CV_64FC1, cv::Scalar(ambient));  // stray light, the dark shot too
+    for (std::size_t i = 0; i < view.size(); ++i)
+      radiance.at<double>(static_cast<int>(view.pixel[i])) += sh.diffuse[i] / 2 + (parallel ? sh.specular[i] : 0.0);
+    cv::Mat img(cal.height, cal.width, CV_16UC1);
+    for (int p = 0; p < img.rows * img.cols; ++p) {
+      const double v = g * radiance.at<double>(p);
+      const double noisy = v + std::sqrt(v / 4 + 4) * unit(rng) + cam.black_level;
+      img.at<std::uint16_t>(p) = static_cast<std::uint16_t>(std::clamp(std::round(noisy), 0.0, 4095.0));
+    }
+    ShotFrame f;
+    f.index = static_cast<int>(s);
+    f.pattern = pat;
+    f.polarization = parallel ? Polarization::Parallel : Polarization::Cross;
+    f.image = img;
+    f.file = "frames/cam0/" + ShotSpec{f.pattern, f.polarization}.fileStem(f.index) + ".pgm";
+    r.shots.push_back(std::move(f));
+  }
+  return r;
+}
+
+struct Errors {
+  double diffuse = 0, specular = 0;
+  double diffuse_r2 = 0, specular_r2 = 0;  // detail fidelity, see detailR2
+};
+
+// Detail fidelity: R^2 of the map's high-pass band (wavelengths below about
+// 5 px: the map minus its Gaussian of sigma 1 px, whose response is 1/2 at
+// 5 px) against the truth's, over pixels 4 px inside both masks. 1: every
+// fine detail of the truth is there; 0: none of it (or as much noise as
+// detail); negative: more invented than real detail.
+double detailR2(const cv::Mat& est, const cv::Mat& truth, const cv::Mat& mask_a, const cv::Mat& mask_b) {
+  cv::Mat both = mask_a & mask_b, inner, be, bt;
+  cv::erode(both, inner, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(9, 9)));
+  cv::GaussianBlur(est, be, cv::Size(7, 7), 1.0);
+  cv::GaussianBlur(truth, bt, cv::Size(7, 7), 1.0);
+  be = est - be;
+  bt = truth - bt;
+  double res = 0, tot = 0;
+  cv::Vec3d mean(0, 0, 0);
+  std::size_t n = 0;
+  for (int y = 0; y < est.rows; ++y)
+    for (int x = 0; x < est.cols; ++x)
+      if (inner.at<std::uint8_t>(y, x)) {
+        mean += cv::Vec3d(bt.at<cv::Vec3f>(y, x));
+        ++n;
+      }
+  if (n == 0) return 0;
+  mean /= static_cast<double>(n);
+  for (int y = 0; y < est.rows; ++y)
+    for (int x = 0; x < est.cols; ++x)
+      if (inner.at<std::uint8_t>(y, x)) {
+        const cv::Vec3d e(be.at<cv::Vec3f>(y, x)), t(bt.at<cv::Vec3f>(y, x));
+        res += (e - t).dot(e - t);
+        tot += (t - mean).dot(t - mean);
+      }
+  return tot > 0 ? 1 - res / tot : 0;
+}
+
+Errors errors(const Rendered& r, const ReconOptions& opt, CameraMaps& maps) {
+  const auto st = reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps);
+  EXPECT_TRUE(st.ok()) << st.error().message;
+  return {angularError(maps.normal_diffuse, r.truth_normal, maps.mask, r.truth_mask).mean_deg,
+          angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).mean_deg,
+          detailR2(maps.normal_diffuse, r.truth_normal, maps.mask, r.truth_mask),
+          detailR2(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask)};
+}
+
+class AdaptiveFilter : public ::testing::TestWithParam<Case> {};
+
+TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
+  const Case k = GetParam();
+  const Rendered r = render(k, 11);
+  ReconOptions opt;
+  CameraMaps maps;
+  const Errors def = errors(r, opt, maps);
+  const double chosen_d = maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>();
+  const double chosen_s = maps.info["parameters"]["specular_normal_sigma_px"].get<double>();
+  const json filters = maps.info["parameters"]["normal_filters"];  // a copy: the sweep reuses maps
+  EXPECT_EQ(filters["diffuse"]["method"], "sure");
+  EXPECT_EQ(filters["specular"]["method"], "sure");
+  // The sweep with the truth, 0-4 px in 0.25 px steps, then to 6 px in 0.5.
+  double best_d = 1e9, best_s = 1e9, at_d = 0, at_s = 0, best_r2_s = 0;
+  for (double w = 0; w <= 6.0 + 1e-9; w += w < 4 ? 0.25 : 0.5) {
+    ReconOptions fixed;
+    fixed.diffuse_normal_sigma_px = w;
+    fixed.specular_normal_sigma_px = w;
+    const Errors e = errors(r, fixed, maps);
+    if (e.diffuse < best_d) best_d = e.diffuse, at_d = w;
+    if (e.specular < best_s) best_s = e.specular, at_s = w, best_r2_s = e.specular_r2;
+  }
+  std::printf("%s-shot exposure %.2f relief %.1f deg: diffuse %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f, "
+              "estimated rms %.2f), specular %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f); "
+              "detail R2 specular %.2f (best width %.2f)\n",
+              k.protocol, k.exposure, k.bump_deg, def.diffuse, chosen_d, best_d, at_d, def.diffuse / best_d,
+              filters["diffuse"]["estimated_rms_deg"].get<double>(), def.specular, chosen_s, best_s, at_s,
+              def.specular / best_s, def.specular_r2, best_r2_s);
+  if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", filters.dump().c_str());
+  EXPECT_LE(def.diffuse, 1.1 * best_d) << "diffuse: chosen " << chosen_d << " px, best " << at_d << " px";
+  EXPECT_LE(def.specular, 1.1 * best_s) << "specular: chosen " << chosen_s << " px, best " << at_s << " px";
+}
+
+// The Phong exponent map against the exponent the head was rendered with:
+// mean relative error <= 20 % where ks is at least its median, and most of
+// those pixels estimated.
+class SpecularExponent : public ::testing::TestWithParam<Case> {};
+
+TEST_P(SpecularExponent, WithinAFifthWhereTheSpecularSignalIsStrong) {
+  const Case k = GetParam();
+  const Rendered r = render(k, 5);
+  ReconOptions opt;
+  CameraMaps maps;
+  ASSERT_TRUE(reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps).ok());
+  ASSERT_FALSE(maps.specular_exponent.empty());
+  std::vector<float> ks;
+  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p)
+    if (r.truth_mask.at<std::uint8_t>(p)) ks.push_back(r.truth_ks.at<float>(p));
+  ASSERT_FALSE(ks.empty());
+  std::nth_element(ks.begin(), ks.begin() + static_cast<std::ptrdiff_t>(ks.size() / 2), ks.end());
+  const float median_ks = ks[ks.size() / 2];
+  double sum = 0;
+  std::size_t n = 0, strong = 0;
+  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p) {
+    if (!r.truth_mask.at<std::uint8_t>(p) || !maps.mask.at<std::uint8_t>(p) || r.truth_ks.at<float>(p) < median_ks)
+      continue;
+    ++strong;
+    const float m = maps.specular_exponent.at<float>(p);
+    if (m <= 0) continue;
+    sum += std::abs(m - k.exponent) / k.exponent;
+    ++n;
+  }
+  ASSERT_GT(strong, 0u);
+  const double rel = n ? sum / static_cast<double>(n) : 1e9;
+  std::printf("%s-shot, exponent %.0f: mean relative error %.3f over %zu of %zu pixels with ks >= median %.3f; %s\n",
+              k.protocol, k.exponent, rel, n, strong, median_ks,
+              maps.info["methods"]["specular_exponent"].dump().c_str());
+  EXPECT_LE(rel, 0.20);
+  EXPECT_GE(n, strong / 2) << "too few pixels estimated";
+}
+
+INSTANTIATE_TEST_SUITE_P(ProtocolAndExponent, SpecularExponent,
+                         ::testing::Values(Case{"15", 1.0, 3, 20}, Case{"15", 1.0, 3, 40}, Case{"15", 1.0, 3, 80},
+                                           Case{"8", 1.0, 3, 20}, Case{"8", 1.0, 3, 40}),
+                         [](const ::testing::TestParamInfo<Case>& i) {
+                           return std::string("p") + i.param.protocol + "_m" +
+                                  std::to_string(static_cast<int>(i.param.exponent));
+                         });
+
+INSTANTIATE_TEST_SUITE_P(ExposureReliefProtocol, AdaptiveFilter,
+                         ::testing::Values(Case{"15", 1.0, 3}, Case{"15", 0.5, 3}, Case{"15", 0.25, 3},
+                                           Case{"15", 1.0, 10}, Case{"15", 0.5, 10}, Case{"15", 0.25, 10},
+                                           Case{"15", 1.0, 0.5}, Case{"8", 1.0, 3}, Case{"8", 0.5, 3},
+                                           Case{"8", 0.25, 3}, Case{"8", 1.0, 10}, Case{"8", 0.25, 10},
+                                           Case{"8", 1.0, 0.5}),
+                         [](const ::testing::TestParamInfo<Case>& i) {
+                           char name[64];
+                           std::snprintf(name, sizeof name, "p%s_exp%03d_relief%02d", i.param.protocol,
+                                         static_cast<int>(i.param.exposure * 100), static_cast<int>(i.param.bump_deg * 10));
+                           return std::string(name);
+                         });
+
+}  // namespace
+}  // namespace polarig::recontest
