@@ -221,8 +221,8 @@ int main(int argc, char** argv) {
   app.add_option("--threads", threads, "ReconOptions::threads");
   app.add_option("--width", width);
   app.add_option("--height", height);
-  std::string exr = "zip";
-  app.add_option("--exr", exr, "EXR compression for the I/O figure: none, rle, zips, zip, piz");
+  std::string exr = ReconOptions{}.exr_compression;  // the library default
+  app.add_option("--exr", exr, "EXR compression for the I/O figure: none, rle (default), zips, zip, piz");
   app.add_option("--dir", dir, "where the take is written for the I/O figure");
   CLI11_PARSE(app, argc, argv);
 

@@ -5,14 +5,15 @@
 // specular normals over truth mask ∩ valid mask; diffuse albedo proportional
 // to the truth within 2 % (coefficient of variation of the ratio).
 //
-// With the library's default normal filters (Gaussian, 1.0 px diffuse,
-// 1.5 px specular, on the normal vectors only; albedo unfiltered) the targets
-// are met and asserted for polarized-gradient-15 and lambertian-3, and for the
-// diffuse normals of polarized-gradient-8. NOT MET: polarized-gradient-8's
-// specular normals (about 1.2 degrees: one-sided gradients carry 3-4.6x the
-// variance, and no filter shape measured gets under 1.12 degrees, see
-// bench/recon_filter_study.cpp); that one limit is a regression guard at
-// measured + 30 %. docs/reconstruction.md has the numbers.
+// With the library's default normal filters (a Gaussian on the normal vectors
+// only, its width chosen per take and per map from the noise model; albedo
+// unfiltered) the targets are met and asserted for polarized-gradient-15 and
+// lambertian-3, and for the diffuse normals of polarized-gradient-8. The
+// 8-shot specular normals keep a regression guard (about 1.2 degrees at fixed
+// widths: one-sided gradients carry 3-4.6x the variance); issue 11 replaced
+// the fixed target by the rule "within 1.1x of the best fixed width", which
+// tests/unit/reconstruction/adaptive_filter_test.cpp asserts.
+// docs/reconstruction.md has the numbers.
 #include <gtest/gtest.h>
 
 #include "../../sim/daemon_fixture.h"
