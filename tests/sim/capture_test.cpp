@@ -117,7 +117,16 @@ TEST_F(CaptureTest, FullFifteenShotTakeLandsOnDiskWithTimingAndTruth) {
   EXPECT_EQ(status.at("state"), "idle");
   EXPECT_EQ(status.at("counters").at("takes_complete"), 1);
   EXPECT_EQ(status.at("counters").at("frames_written"), 30);
-  EXPECT_EQ(status.at("counters").at("frames_dropped"), 0);
+  // A frame late under load (ctest -j2 on 2 cores) is dropped and its shot
+  // re-shot: the take is still complete. What must hold is the accounting:
+  // no drop without a re-shoot, at most one drop per camera per re-shoot.
+  const auto retaken = m.at("timing").at("shots_retaken").get<std::uint64_t>();
+  const auto dropped = status.at("counters").at("frames_dropped").get<std::uint64_t>();
+  EXPECT_EQ(status.at("counters").at("shots_retaken").get<std::uint64_t>(), retaken);
+  if (retaken == 0)
+    EXPECT_EQ(dropped, 0u);
+  else
+    EXPECT_LE(dropped, 2 * retaken);
 }
 
 TEST_F(CaptureTest, EveryCompleteTakeIsReconstructedInTheBackground) {
