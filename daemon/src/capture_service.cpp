@@ -32,6 +32,7 @@ struct CaptureService::TakeRun {
   std::mutex error_mutex;
   std::optional<Error> storage_error;  // under error_mutex: a shot whose frames could not be written
   int shots = 0;
+  bool calibration = false;  // the protocol names a board: no maps to make
   std::atomic<int> stored{0};
   std::unique_ptr<storage::TakeRecorder> recorder;
   std::unique_ptr<Observer> observer;
@@ -462,6 +463,7 @@ Result<json> CaptureService::startTake(const QueueItem& item) {
   run->protocol = protocol->name;
   run->item = item;
   run->shots = static_cast<int>(protocol->shots.size());
+  run->calibration = protocol->board.has_value();
   run->recorder = std::move(recorder).value();
   run->observer = std::make_unique<Observer>(*this, run);
 
@@ -625,7 +627,13 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
                                     static_cast<double>(outcome.plan.duration_ns);
   json fields = {{"timing", timing}};
   // The reconstruction's verdict replaces this when it ends (ReconstructionWorker).
-  if (recon_ && st == sequencer::TakeStatus::Complete) fields["qc"] = {{"state", "pending"}};
+  // A calibration take has no gradients to make maps of: it is solved by
+  // `polarig calibrate`, so it is not queued (SESSION_FORMAT.md 1.1).
+  const bool reconstruct = recon_ && st == sequencer::TakeStatus::Complete && !run->calibration;
+  if (reconstruct)
+    fields["qc"] = {{"state", "pending"}};
+  else if (recon_ && st == sequencer::TakeStatus::Complete)
+    fields["qc"] = {{"state", "skipped"}, {"reason", "calibration_take"}};
   if (error)
     fields["error"] = {{"reason", error->reason}, {"message", error->message}, {"device", error->device}};
   Status fin = run->recorder->finish(status, fields);
@@ -667,7 +675,7 @@ void CaptureService::takeEnded(std::shared_ptr<TakeRun> run, const sequencer::Ta
   const std::string type = "take." + std::string(st == sequencer::TakeStatus::Complete ? "completed" : status);
   publish_(type, result);
   for (auto& a : answers) a(result);
-  if (recon_ && st == sequencer::TakeStatus::Complete) recon_->submit(run->take_id, run->path);
+  if (reconstruct) recon_->submit(run->take_id, run->path);
   // What runs next starts a take (devices, disk): on the command thread,
   // after any request already waiting there.
   commands_.post([this] {
