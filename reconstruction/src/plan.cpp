@@ -23,7 +23,7 @@ Key keyOf(const Pattern& p, Polarization pol) {
 // Builds the linear combinations; buffers are allocated on first use.
 class Builder {
  public:
-  explicit Builder(const std::vector<ShotFrame>& shots) : shots_(shots) {
+  explicit Builder(const std::vector<ShotFrame>& shots) {
     // A later shot of the same pattern and state replaces an earlier one
     // (the manifest already drops superseded shots; this keeps one of each).
     for (std::size_t i = 0; i < shots.size(); ++i)
@@ -65,7 +65,6 @@ class Builder {
   bool used(int shot) const { return used_.count(shot) != 0; }
 
  private:
-  const std::vector<ShotFrame>& shots_;
   std::map<Key, int> index_;
   std::map<int, int> buf_of_;
   std::map<int, bool> used_;

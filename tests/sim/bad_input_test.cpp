@@ -130,7 +130,9 @@ TEST_F(BadInputTest, NamesWithSlashesOrDotsCreateNothing) {
   }
   // Only the one valid subject exists on disk.
   std::vector<std::string> top;
-  for (const auto& e : fs::directory_iterator(daemon_->storage())) top.push_back(e.path().filename().string());
+  for (const auto& e : fs::directory_iterator(daemon_->storage()))
+    if (e.path().filename() != "polarigd.lock")  // the daemon's own (docs/session-format.md)
+      top.push_back(e.path().filename().string());
   EXPECT_EQ(top, std::vector<std::string>{"emily"});
 }
 
