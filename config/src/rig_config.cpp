@@ -474,6 +474,17 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     rig.sequencer = parseSequencer(s);
   }
 
+  if (top.has("links")) {
+    Fields s(top.raw("links"), source, "links");
+    auto& l = rig.links;
+    l.poll_ns = msToNs(s.num("poll_ms", nsToMs(l.poll_ns), 1.0, 60'000.0));
+    l.first_retry_ns = msToNs(s.num("first_retry_ms", nsToMs(l.first_retry_ns), 1.0, 600'000.0));
+    l.max_retry_ns = msToNs(s.num("max_retry_ms", nsToMs(l.max_retry_ns), 1.0, 3'600'000.0));
+    if (l.first_retry_ns < l.poll_ns) s.fail("first_retry_ms", "must be at least poll_ms");
+    if (l.max_retry_ns < l.first_retry_ns) s.fail("max_retry_ms", "must be at least first_retry_ms");
+    s.noOthers();
+  }
+
   rig.protocols = shippedProtocols(rig.leds);
   if (top.has("protocols")) {
     const json& list = top.raw("protocols");

@@ -258,7 +258,7 @@ int main(int argc, char** argv) {
       service.onDeviceState(id, s, why);
     });
   // Lost devices are noticed and reconnected by themselves (not during a take).
-  drivers::LinkSupervisor links(rig.value()->all(), drivers::LinkSupervisorOptions{}, [&seq] { return !seq.busy(); });
+  drivers::LinkSupervisor links(rig.value()->all(), cfg.links, [&seq] { return !seq.busy(); });
   links.start();
   daemon::registerMethods(server, service);
   daemon::registerReconstructionMethods(server, recon.get(), cfg.storage.root);

@@ -7,8 +7,8 @@
 namespace polarig::drivers {
 
 LinkSupervisor::LinkSupervisor(std::vector<Device*> devices, LinkSupervisorOptions options,
-                               std::function<bool()> may_recover)
-    : devices_(std::move(devices)), options_(options), may_recover_(std::move(may_recover)) {
+                               std::function<bool()> may_recover, const Clock& clock)
+    : devices_(std::move(devices)), options_(options), may_recover_(std::move(may_recover)), clock_(clock) {
   options_.poll_ns = std::max<TimeNs>(options_.poll_ns, kMillisecond);
   options_.first_retry_ns = std::max<TimeNs>(options_.first_retry_ns, options_.poll_ns);
   options_.max_retry_ns = std::max(options_.max_retry_ns, options_.first_retry_ns);
@@ -38,12 +38,13 @@ void LinkSupervisor::run() {
     cv_.wait_for(lk, std::chrono::nanoseconds(options_.poll_ns), [&] { return stop_; });
     if (stop_) break;
     lk.unlock();
-    checkOnce(SteadyClock::instance().now());
+    checkOnce();
     lk.lock();
   }
 }
 
-void LinkSupervisor::checkOnce(TimeNs now) {
+void LinkSupervisor::checkOnce() {
+  const TimeNs now = clock_.now();
   for (Device* d : devices_) {
     Retry& r = retries_[d];
     DeviceState s = d->state();
@@ -78,11 +79,13 @@ void LinkSupervisor::checkOnce(TimeNs now) {
       r = Retry{};
       continue;
     }
+    // Gaps first_retry, 2x, 4x ... up to max_retry, counted from the end of
+    // the attempt: a reconnect may itself take a while.
+    r.backoff_ns = std::min(r.backoff_ns * 2, options_.max_retry_ns);
+    r.next_ns = clock_.now() + r.backoff_ns;
     spdlog::log(r.attempts == 1 ? spdlog::level::warn : spdlog::level::debug,
                 "device {} still {}: {}; next attempt in {:.2f} s", d->id(), toString(s), st.error().message,
                 nsToMs(r.backoff_ns) / 1000.0);
-    r.next_ns = SteadyClock::instance().now() + r.backoff_ns;
-    r.backoff_ns = std::min(r.backoff_ns * 2, options_.max_retry_ns);
   }
 }
 

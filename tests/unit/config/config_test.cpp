@@ -134,3 +134,28 @@ TEST(ConfigStorage, BadModesAndGroupsNameTheField) {
 
 }  // namespace
 }  // namespace polarig::config
+
+namespace polarig::config {
+namespace {
+
+TEST(ConfigLinks, DefaultsAndOverridesAndBoundsNameTheField) {
+  json j = rigJson({{"layout", "fibonacci"}, {"count", 156}});
+  const RigConfig plain = parse(j);
+  EXPECT_EQ(plain.links.poll_ns, 100 * kMillisecond);
+  EXPECT_EQ(plain.links.first_retry_ns, 250 * kMillisecond);
+  EXPECT_EQ(plain.links.max_retry_ns, 4 * kSecond);
+  j["links"] = {{"poll_ms", 50}, {"first_retry_ms", 1000}, {"max_retry_ms", 30000}};
+  const RigConfig set = parse(j);
+  EXPECT_EQ(set.links.poll_ns, 50 * kMillisecond);
+  EXPECT_EQ(set.links.first_retry_ns, kSecond);
+  EXPECT_EQ(set.links.max_retry_ns, 30 * kSecond);
+  j["links"] = {{"first_retry_ms", 5000}, {"max_retry_ms", 1000}};
+  EXPECT_NE(errorOf(j).find("links.max_retry_ms: must be at least first_retry_ms"), std::string::npos) << errorOf(j);
+  j["links"] = {{"poll_ms", 0}};
+  EXPECT_NE(errorOf(j).find("links.poll_ms"), std::string::npos) << errorOf(j);
+  j["links"] = {{"poll_s", 1}};
+  EXPECT_NE(errorOf(j).find("links.poll_s"), std::string::npos) << errorOf(j);
+}
+
+}  // namespace
+}  // namespace polarig::config

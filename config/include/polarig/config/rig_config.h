@@ -16,6 +16,7 @@
 #include <nlohmann/json.hpp>
 
 #include "polarig/common/pattern.h"
+#include "polarig/drivers/link_supervisor.h"
 #include "polarig/drivers/registry.h"
 #include "polarig/sequencer/sequencer.h"
 
@@ -70,6 +71,7 @@ struct RigConfig {
   StorageConfig storage;
   ServerConfig server;
   sequencer::SequencerOptions sequencer;
+  drivers::LinkSupervisorOptions links;  // lost devices: how often checked, how soon reconnected
   std::map<std::string, CaptureProtocol> protocols;
   std::string default_protocol = "polarized-gradient-15";
   nlohmann::json sim = nlohmann::json::object();  // shared sim-world options

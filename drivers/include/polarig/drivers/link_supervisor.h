@@ -32,8 +32,9 @@ struct LinkSupervisorOptions {
 
 class LinkSupervisor {
  public:
+  // `clock` times the backoff (a ManualClock in tests); it must outlive this.
   LinkSupervisor(std::vector<Device*> devices, LinkSupervisorOptions options,
-                 std::function<bool()> may_recover);
+                 std::function<bool()> may_recover, const Clock& clock = SteadyClock::instance());
   ~LinkSupervisor();
   LinkSupervisor(const LinkSupervisor&) = delete;
   LinkSupervisor& operator=(const LinkSupervisor&) = delete;
@@ -41,8 +42,9 @@ class LinkSupervisor {
   void start();
   void stop();  // joins; bounded by one recover() in progress
 
-  // One pass (what the thread does every poll period); for tests.
-  void checkOnce(TimeNs now);
+  // One pass at the clock's now() (what the thread does every poll period);
+  // for tests. Not while the thread runs.
+  void checkOnce();
 
  private:
   struct Retry {
@@ -56,6 +58,7 @@ class LinkSupervisor {
   std::vector<Device*> devices_;
   LinkSupervisorOptions options_;
   std::function<bool()> may_recover_;
+  const Clock& clock_;
   std::map<Device*, Retry> retries_;  // touched by checkOnce only
   std::mutex mutex_;
   std::condition_variable cv_;
