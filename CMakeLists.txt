@@ -77,11 +77,12 @@ foreach(lib ARAVIS MODBUS GPIOD LIBUSB LIBV4L2)
   endif()
 endforeach()
 
-# Asio is header-only (Debian libasio-dev), used without Boost.
-find_path(ASIO_INCLUDE_DIR asio.hpp REQUIRED)
+# Boost.Asio and Boost.Beast (HTTP/1.1, WebSocket), header-only from Debian's
+# libboost-dev: Beast needs Boost.Asio, so the whole project uses it.
+find_package(Boost 1.74 REQUIRED)
 add_library(polarig_asio INTERFACE)
-target_include_directories(polarig_asio SYSTEM INTERFACE ${ASIO_INCLUDE_DIR})
-target_compile_definitions(polarig_asio INTERFACE ASIO_STANDALONE ASIO_NO_DEPRECATED)
+target_link_libraries(polarig_asio INTERFACE Boost::headers)
+target_compile_definitions(polarig_asio INTERFACE BOOST_ASIO_NO_DEPRECATED)
 
 # Module libraries; dependencies point one way:
 #   common <- drivers <- sim, sequencer; common <- storage; common <- protocol;

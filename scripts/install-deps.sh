@@ -6,7 +6,7 @@ set -euo pipefail
 
 PACKAGES=(
   build-essential cmake pkg-config git
-  nlohmann-json3-dev libspdlog-dev libfmt-dev libcli11-dev libasio-dev libeigen3-dev
+  nlohmann-json3-dev libspdlog-dev libfmt-dev libcli11-dev libboost-dev libeigen3-dev
   libopencv-dev libopencv-contrib-dev libopenexr-dev
   libaravis-dev aravis-tools libmodbus-dev libgpiod-dev libusb-1.0-0-dev libv4l-dev
   libgtest-dev libgmock-dev libbenchmark-dev

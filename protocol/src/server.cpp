@@ -31,7 +31,7 @@
 // warning, so SYSTEM include does not silence it). Scoped to asio only.
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wnull-dereference"
-#include <asio.hpp>
+#include <boost/asio.hpp>
 #pragma GCC diagnostic pop
 #include <spdlog/spdlog.h>
 
@@ -39,6 +39,7 @@
 #include "polarig/common/clock.h"
 
 namespace polarig::protocol {
+namespace asio = boost::asio;
 namespace {
 
 using json = nlohmann::json;
@@ -252,13 +253,13 @@ class Connection : public std::enable_shared_from_this<Connection> {
 
  private:
   void readMore();
-  void onRead(const asio::error_code& ec, std::size_t n);
+  void onRead(const boost::system::error_code& ec, std::size_t n);
   void processLines();
   void handleLine(std::string_view line);
   void dispatch(const json& msg, const std::shared_ptr<ResponseSink>& sink, std::size_t slot);
   json subscribe(const json& params);
   json unsubscribe(const json& params);
-  void onWritten(const asio::error_code& ec);
+  void onWritten(const boost::system::error_code& ec);
   void refuseLongLine();
   void closeAfterFlush();
   void dropSubscription();
@@ -339,12 +340,12 @@ void Connection::readMore() {
   if (room == 0) return;  // processLines() has already refused the line
   reading_ = true;
   socket_.async_read_some(asio::buffer(chunk_.data(), std::min(room, chunk_.size())),
-                          [self = shared_from_this()](const asio::error_code& ec, std::size_t n) {
+                          [self = shared_from_this()](const boost::system::error_code& ec, std::size_t n) {
                             self->onRead(ec, n);
                           });
 }
 
-void Connection::onRead(const asio::error_code& ec, std::size_t n) {
+void Connection::onRead(const boost::system::error_code& ec, std::size_t n) {
   reading_ = false;
   if (closed_) return;
   if (ec) {
@@ -622,12 +623,12 @@ void Connection::flush() {
   }
   writing_ = true;
   asio::async_write(socket_, buffers_,
-                    [self = shared_from_this()](const asio::error_code& ec, std::size_t) {
+                    [self = shared_from_this()](const boost::system::error_code& ec, std::size_t) {
                       self->onWritten(ec);
                     });
 }
 
-void Connection::onWritten(const asio::error_code& ec) {
+void Connection::onWritten(const boost::system::error_code& ec) {
   writing_ = false;
   pending_bytes_ -= inflight_response_bytes_;
   inflight_response_bytes_ = 0;
@@ -653,7 +654,7 @@ void Connection::closeAfterFlush() {
   closing_ = true;
   dropSubscription();
   close_timer_.expires_after(kCloseGrace);
-  close_timer_.async_wait([self = shared_from_this()](const asio::error_code& ec) {
+  close_timer_.async_wait([self = shared_from_this()](const boost::system::error_code& ec) {
     if (!ec) self->close("did not read its last response");
   });
   flush();
@@ -673,7 +674,7 @@ void Connection::close(std::string_view why) {
   closed_ = true;
   spdlog::debug("protocol: connection {} closed: {}", id_, why);
   dropSubscription();
-  asio::error_code ignored;
+  boost::system::error_code ignored;
   close_timer_.cancel();
   socket_.shutdown(asio::socket_base::shutdown_both, ignored);
   socket_.close(ignored);
@@ -717,7 +718,7 @@ Status Core::listen() {
     spdlog::info("protocol: replaced stale socket {}", path);
   }
 
-  asio::error_code ec;
+  boost::system::error_code ec;
   stream_protocol::acceptor acceptor(io_);
   acceptor.open(stream_protocol(), ec);
   if (!ec) setCloexec(acceptor.native_handle());
@@ -771,12 +772,12 @@ void Core::start() {
 }
 
 void Core::accept() {
-  acceptor_->async_accept([this](const asio::error_code& ec, stream_protocol::socket socket) {
+  acceptor_->async_accept([this](const boost::system::error_code& ec, stream_protocol::socket socket) {
     if (ec == asio::error::operation_aborted || !acceptor_->is_open()) return;
     if (ec) {
       spdlog::warn("protocol: accept failed: {}; retrying", ec.message());
       accept_retry_.expires_after(kAcceptRetry);
-      accept_retry_.async_wait([this](const asio::error_code& wait_ec) {
+      accept_retry_.async_wait([this](const boost::system::error_code& wait_ec) {
         if (!wait_ec) accept();
       });
       return;
@@ -806,7 +807,7 @@ void Core::refuse(stream_protocol::socket socket) {
   // Best effort and never blocking: the line fits any socket buffer.
   [[maybe_unused]] const auto sent =
       ::send(socket.native_handle(), line.data(), line.size(), MSG_NOSIGNAL | MSG_DONTWAIT);
-  asio::error_code ignored;
+  boost::system::error_code ignored;
   socket.close(ignored);
 }
 
@@ -822,7 +823,7 @@ void Core::connectionClosed(std::uint64_t id) {
 }
 
 void Core::shutdownOnIoThread() {
-  asio::error_code ignored;
+  boost::system::error_code ignored;
   if (acceptor_) acceptor_->close(ignored);
   accept_retry_.cancel();
   auto open = connections_;  // close() erases from connections_
