@@ -1,9 +1,13 @@
 # polarigd: joins every module. The service library is linked by the tests too.
 add_library(polarig_daemon STATIC src/capture_flow.cpp src/capture_service.cpp src/command_queue.cpp
-  src/config_check.cpp src/hardware.cpp src/methods.cpp src/reconstruction_methods.cpp src/reconstruction_worker.cpp
+  src/config_check.cpp src/console_dir.cpp src/hardware.cpp src/methods.cpp src/reconstruction_methods.cpp src/reconstruction_worker.cpp
   src/rig_lock.cpp src/service_notify.cpp src/slurm_runner.cpp src/take_results.cpp src/worker.cpp)
 target_include_directories(polarig_daemon PUBLIC src)
 target_compile_definitions(polarig_daemon PUBLIC POLARIG_VERSION="${PROJECT_VERSION}")
+# The console's static files (console_dir.cpp): installed under share/, or this source tree's.
+include(GNUInstallDirs)
+target_compile_definitions(polarig_daemon PRIVATE POLARIG_CONSOLE_SOURCE_DIR="${PROJECT_SOURCE_DIR}/console"
+  POLARIG_CONSOLE_INSTALL_SUBDIR="${CMAKE_INSTALL_DATADIR}/polarig/console")
 target_link_libraries(polarig_daemon PUBLIC polarig_config polarig_sequencer polarig_storage
   polarig_protocol polarig_sim polarig_sim_stage polarig_drivers polarig_reconstruction polarig_geometry spdlog::spdlog PRIVATE polarig_warnings)
 

@@ -67,6 +67,12 @@ if(TARGET polarigd)
   install(FILES ${shipped_protocols} DESTINATION ${data_dir}/protocols COMPONENT runtime)
   install(FILES ${PROJECT_SOURCE_DIR}/config/rig.sim.json ${PROJECT_SOURCE_DIR}/docs/examples/rig.stage.json
     DESTINATION ${data_dir}/examples COMPONENT runtime)
+  # The operator console polarigd serves at / (server.http); found there by
+  # polarigd next to its installed binary (daemon/src/console_dir.cpp).
+  if(EXISTS ${PROJECT_SOURCE_DIR}/console)
+    install(DIRECTORY ${PROJECT_SOURCE_DIR}/console/ DESTINATION ${data_dir}/console COMPONENT runtime
+      PATTERN "node_modules" EXCLUDE)
+  endif()
 
   # The service's rig: the simulated rig, storing under the StateDirectory.
   file(READ ${PROJECT_SOURCE_DIR}/config/rig.sim.json service_rig)

@@ -14,7 +14,7 @@ function(polarig_add_test name)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS "${ARG_LABELS}" TIMEOUT 240)
 endfunction()
 
-set(test_modules common drivers sim sequencer storage reconstruction geometry protocol config daemon cli
+set(test_modules common drivers sim sequencer storage reconstruction geometry protocol net config daemon cli
   aravis v4l2 modbus gpio ftdi)
 if(POLARIG_RECONSTRUCTION_ONLY)
   set(test_modules reconstruction geometry cli)

@@ -1,6 +1,8 @@
 #include "polarig/config/rig_config.h"
 
+#include <arpa/inet.h>
 #include <grp.h>
+#include <netinet/in.h>
 
 #include <cmath>
 #include <cstdlib>
@@ -464,9 +466,22 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     Fields s(top.raw("server"), source, "server");
     rig.server.socket = s.str("socket", std::string());
     if (!rig.server.socket.empty()) rig.server.socket = expandHome(rig.server.socket, base_dir).string();
-    rig.server.tcp = s.str("tcp", std::string());
+    if (const auto tcp = s.str("tcp", std::string()); !tcp.empty())
+      rig.server.tcp = parseListenAddress(tcp, source, "server.tcp");
+    if (const auto http = s.str("http", std::string()); !http.empty())
+      rig.server.http = parseListenAddress(http, source, "server.http");
+    if (const auto dir = s.str("console_dir", std::string()); !dir.empty())
+      rig.server.console_dir = expandHome(dir, base_dir);
+    rig.server.login_timeout_s = s.num("login_timeout_s", 10.0, 0.1, 3600.0);
+    rig.server.max_connections = static_cast<std::size_t>(s.integer("max_connections", 128, 1, 10'000));
     rig.server.event_buffer = static_cast<std::size_t>(s.integer("event_buffer", 1024, 16, 1'000'000));
     s.noOthers();
+  }
+  if (top.has("auth")) {
+    Fields a(top.raw("auth"), source, "auth");
+    if (const auto file = a.str("tokens_file", std::string()); !file.empty())
+      rig.auth.tokens_file = expandHome(file, base_dir);
+    a.noOthers();
   }
 
   if (top.has("sequencer")) {
@@ -573,6 +588,45 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
                "camera " + rig.devices[i].id + " is a v4l2 camera, which needs the trigger back end "
                "\"v4l2_software\" (the rig's trigger " + trigger->id + " is \"" + trigger->backend + "\")");
   return rig;
+}
+
+ListenAddress parseListenAddress(const std::string& text, const std::string& source, const std::string& field) {
+  auto bad = [&](const std::string& why) -> ListenAddress {
+    throw ConfigError(source, field,
+                      "\"" + text + "\" " + why +
+                          " (\"127.0.0.1:7611\", \"[::1]:7611\", \"7611\" for loopback, \":7611\" for every interface)");
+  };
+  ListenAddress a;
+  a.field = field;
+  std::string host, port;
+  if (text.find(':') == std::string::npos) {
+    host = "127.0.0.1";  // a bare port stays on this machine
+    port = text;
+  } else if (text.front() == '[') {
+    const auto close = text.find(']');
+    if (close == std::string::npos || close + 1 >= text.size() || text[close + 1] != ':')
+      return bad("is not [IPv6]:PORT");
+    host = text.substr(1, close - 1);
+    port = text.substr(close + 2);
+    in6_addr v6{};
+    if (::inet_pton(AF_INET6, host.c_str(), &v6) != 1) return bad("has no IPv6 address in its brackets");
+  } else {
+    const auto colon = text.rfind(':');
+    if (text.find(':') != colon) return bad("is an IPv6 address without brackets");
+    host = text.substr(0, colon);
+    port = text.substr(colon + 1);
+    if (host.empty()) host = "0.0.0.0";  // said explicitly: every interface
+    if (host == "localhost") host = "127.0.0.1";
+    in_addr v4{};
+    if (::inet_pton(AF_INET, host.c_str(), &v4) != 1) return bad("does not start with an IP address (host names are not resolved)");
+  }
+  if (port.empty() || port.size() > 5 || port.find_first_not_of("0123456789") != std::string::npos)
+    return bad("has no port number");
+  const int p = std::stoi(port);
+  if (p > 65535) return bad("has a port over 65535");
+  a.host = host;
+  a.port = p;
+  return a;
 }
 
 RigConfig loadEmbeddedRig() {

@@ -20,6 +20,7 @@
 
 #include "capture_service.h"
 #include "config_check.h"
+#include "console_dir.h"
 #include "hardware.h"
 #include "methods.h"
 #include "polarig/common/files.h"
@@ -105,9 +106,12 @@ std::string statusLine(const nlohmann::json& st) {
 int main(int argc, char** argv) {
   using namespace polarig;
   CLI::App app{"polarigd: light-stage capture daemon"};
-  std::string config_file, socket_flag, storage_flag, log_level = "info", check_config_file;
+  std::string config_file, socket_flag, storage_flag, log_level = "info", check_config_file, http_flag, tokens_flag;
   app.add_option("--config", config_file, "rig config (JSON); default: the embedded simulated rig");
   app.add_option("--socket", socket_flag, "Unix socket path");
+  app.add_option("--http", http_flag,
+                 "HTTP listener (console, WebSocket /rpc, /files): HOST:PORT, or PORT for loopback; sets server.http");
+  app.add_option("--tokens", tokens_flag, "tokens file (lines \"<role> <token>\", mode 0600); sets auth.tokens_file");
   app.add_option("--storage", storage_flag, "storage root (overrides the config)");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error")
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
@@ -144,6 +148,22 @@ int main(int argc, char** argv) {
     return fail(std::string("bad config: ") + e.what(), 2);
   }
   if (!storage_flag.empty()) cfg.storage.root = std::filesystem::absolute(storage_flag).lexically_normal();
+  std::shared_ptr<const protocol::Tokens> tokens;
+  try {
+    if (!http_flag.empty()) cfg.server.http = config::parseListenAddress(http_flag, "--http", "server.http");
+  } catch (const config::ConfigError& e) {
+    return fail(std::string("bad config: ") + e.what(), 2);
+  }
+  if (!tokens_flag.empty()) cfg.auth.tokens_file = std::filesystem::absolute(tokens_flag).lexically_normal();
+  if ((cfg.server.tcp || cfg.server.http) && cfg.auth.tokens_file.empty())
+    return fail("bad config: " + cfg.source + ": " + (cfg.server.tcp ? "server.tcp" : "server.http") +
+                    " needs auth.tokens_file (or --tokens FILE): without tokens nobody could log in",
+                2);
+  if (!cfg.auth.tokens_file.empty()) {
+    auto loaded = protocol::Tokens::load(cfg.auth.tokens_file);
+    if (!loaded) return fail("bad config: auth.tokens_file: " + loaded.error().message, 2);
+    tokens = std::make_shared<const protocol::Tokens>(std::move(loaded).value());
+  }
   const std::string socket_path = resolveSocketPath(socket_flag, cfg.server.socket);
 
   // Who may read the captures: every file and directory polarigd creates,
@@ -204,12 +224,23 @@ int main(int argc, char** argv) {
   protocol::ServerOptions sopts;
   sopts.socket_path = socket_path;
   sopts.event_buffer = cfg.server.event_buffer;
+  sopts.max_connections = cfg.server.max_connections;
+  auto toListen = [](const config::ListenAddress& a) { return protocol::ListenAddress{a.host, a.port, a.field}; };
+  if (cfg.server.tcp) sopts.tcp = toListen(*cfg.server.tcp);
+  if (cfg.server.http) sopts.http = toListen(*cfg.server.http);
+  sopts.tokens = tokens;
+  sopts.console_dir = cfg.server.console_dir.empty() ? daemon::defaultConsoleDir() : cfg.server.console_dir;
+  sopts.files_root = cfg.storage.root;
+  sopts.login_timeout = std::chrono::milliseconds(static_cast<long>(cfg.server.login_timeout_s * 1000));
   protocol::Server server(sopts);
   if (auto st = server.listen(); !st) {
     seq.shutdown();
     rig.value()->closeAll();
-    return fail(st.error().message);
+    // A TCP/HTTP address that cannot be bound is the config's field: status 2, like any bad field.
+    const bool listener = st.error().reason == "cannot_listen" || st.error().reason == "bad_address";
+    return fail(st.error().message, listener ? 2 : 1);
   }
+  if (sopts.http) spdlog::info("console: http://{}/ (files from {})", server.httpAddress(), sopts.console_dir.string());
 
   daemon::CaptureService service(cfg, *rig.value(), seq, store, writer,
                                  [&server](const std::string& type, nlohmann::json fields) {

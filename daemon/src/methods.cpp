@@ -37,7 +37,7 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
 
   // Methods answered later, from another thread (capture.wait, devices.probe).
   using DeferredFn = void (CaptureService::*)(const json&, Answer);
-  auto addDeferred = [&](const std::string& name, DeferredFn fn) {
+  auto addDeferred = [&](const std::string& name, DeferredFn fn, protocol::Access access) {
     server.addMethod(
         name,
         [&svc, fn](protocol::Call& call) {
@@ -47,12 +47,33 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
             else reply->error(r.error());
           });
         },
-        false);
+        access);
   };
 
   // Answered on the I/O thread: in memory only, never blocking.
-  server.addMethod("rig.info", [&svc](protocol::Call& c) { answer(c, svc.rigInfo()); }, false);
-  server.addMethod("rig.status", [&svc](protocol::Call& c) { answer(c, svc.rigStatus()); }, false);
+  // Both also say who is asking (role) and rig.info where the daemon listens.
+  server.addMethod(
+      "rig.info",
+      [&svc, &server](protocol::Call& c) {
+        auto r = svc.rigInfo();
+        if (r) {
+          json& info = r.value();
+          info["role"] = protocol::toString(c.role);
+          info["listeners"] = {{"unix", server.socketPath()},
+                               {"tcp", server.tcpAddress().empty() ? json(nullptr) : json(server.tcpAddress())},
+                               {"http", server.httpAddress().empty() ? json(nullptr) : json(server.httpAddress())}};
+        }
+        answer(c, std::move(r));
+      },
+      protocol::Access::kRead);
+  server.addMethod(
+      "rig.status",
+      [&svc](protocol::Call& c) {
+        auto r = svc.rigStatus();
+        if (r) r.value()["role"] = protocol::toString(c.role);
+        answer(c, std::move(r));
+      },
+      protocol::Access::kRead);
   addCommand("devices.list", &CaptureService::devicesList, false);
   addCommand("devices.set", &CaptureService::devicesSet, true);
 
@@ -62,8 +83,9 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
   addCommand("session.list", &CaptureService::sessionList, false);
 
   addCommand("capture.start", &CaptureService::captureStart, true);
-  addDeferred("capture.wait", &CaptureService::captureWait);
-  addDeferred("devices.probe", &CaptureService::devicesProbe);
+  addDeferred("capture.wait", &CaptureService::captureWait, protocol::Access::kRead);
+  // Opens hardware to look for it: an operator's call, though it changes no state.
+  addDeferred("devices.probe", &CaptureService::devicesProbe, protocol::Access::kControl);
   addCommand("capture.pause", &CaptureService::capturePause, true);
   addCommand("capture.resume", &CaptureService::captureResume, true);
   addCommand("capture.abort", &CaptureService::captureAbort, true);
@@ -77,11 +99,13 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
   addCommand("queue.stop", &CaptureService::queueStop, true);
 
   // The lock methods are not themselves subject to the lock: acquire answers
-  // "locked" by itself, release needs the key anyway.
+  // "locked" by itself, release needs the key anyway. Viewers may not take it.
   server.addMethod(
-      "lock.acquire", [&svc](protocol::Call& c) { answer(c, svc.lockAcquire(withoutLockKey(c.params))); }, false);
+      "lock.acquire", [&svc](protocol::Call& c) { answer(c, svc.lockAcquire(withoutLockKey(c.params))); },
+      protocol::Access::kControl);
   server.addMethod(  // its lock_key is the one to release, so it is not stripped
-      "lock.release", [&svc](protocol::Call& c) { answer(c, svc.lockRelease(c.params)); }, false);
+      "lock.release", [&svc](protocol::Call& c) { answer(c, svc.lockRelease(c.params)); },
+      protocol::Access::kControl);
 
   addCommand("sim.fault", &CaptureService::simFault, true);
 

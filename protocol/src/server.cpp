@@ -1,6 +1,7 @@
-// The JSON-RPC server: one asio I/O thread owns the acceptor and every
-// connection; publish() and Reply reach it by posting. See server.h for the
-// behaviour choices (framing limit, events.dropped, caps).
+// The JSON-RPC server core: one asio I/O thread owns the acceptors and every
+// connection; publish() and Reply reach it by posting. The transports are in
+// stream_connection.cpp (Unix socket, TCP) and http.cpp (HTTP, WebSocket).
+// See server.h for the behaviour choices (framing limit, events.dropped, caps).
 #include "polarig/protocol/server.h"
 
 #include <fcntl.h>
@@ -10,66 +11,27 @@
 #include <unistd.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cerrno>
-#include <chrono>
-#include <cstdio>
 #include <cstring>
-#include <ctime>
-#include <deque>
 #include <filesystem>
-#include <map>
-#include <mutex>
-#include <string_view>
-#include <thread>
-#include <unordered_map>
 #include <utility>
-#include <vector>
 
-// GCC 12 reports a false "potential null pointer dereference" inside asio's
-// scheduler once it is inlined here (-Wnull-dereference is a middle-end
-// warning, so SYSTEM include does not silence it). Scoped to asio only.
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wnull-dereference"
-#include <boost/asio.hpp>
-#pragma GCC diagnostic pop
 #include <spdlog/spdlog.h>
 
+#include "core.h"
 #include "jsonrpc.h"
 #include "polarig/common/clock.h"
 
 namespace polarig::protocol {
-namespace asio = boost::asio;
+namespace detail {
 namespace {
 
-using json = nlohmann::json;
 using asio::local::stream_protocol;
-using detail::errorResponse;
-using detail::rpcError;
-using detail::toLine;
 
-constexpr std::size_t kReadChunk = 64 * 1024;
-// A connection closed for a bad line gets this long to read its last error
-// before the socket is closed anyway (a client that never reads must not
-// keep it open).
-constexpr auto kCloseGrace = std::chrono::seconds(2);
 // accept() failing (EMFILE, ENFILE) must not spin the I/O thread.
 constexpr auto kAcceptRetry = std::chrono::milliseconds(100);
-
-constexpr std::string_view kSubscribe = "events.subscribe";
-constexpr std::string_view kUnsubscribe = "events.unsubscribe";
-
-
-std::int64_t monotonicNs() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::steady_clock::now().time_since_epoch())
-      .count();
-}
-
-bool isBlank(std::string_view s) {
-  return std::all_of(s.begin(), s.end(),
-                     [](char c) { return c == ' ' || c == '\t' || c == '\r'; });
-}
+// Peer addresses remembered for the login slow-down; the oldest go first.
+constexpr std::size_t kMaxTrackedPeers = 4096;
 
 void setCloexec(int fd) { ::fcntl(fd, F_SETFD, FD_CLOEXEC); }
 
@@ -87,118 +49,29 @@ bool peerAlive(const std::string& path) {
   return rc == 0 || err == EAGAIN;
 }
 
-class Connection;
-
-struct QueuedEvent {
-  std::uint64_t seq = 0;
-  std::shared_ptr<const std::string> line;  // built once, shared by every subscriber
-};
-
-// Event state of one subscribed connection, shared between publish() (any
-// thread) and its connection (I/O thread). Guarded by Core::events_mutex_.
-struct Subscription {
-  std::vector<std::string> topics;  // prefixes; "" matches everything
-  std::deque<QueuedEvent> queue;    // at most options.event_buffer
-  std::uint64_t dropped = 0;        // since the last events.dropped was sent
-  std::uint64_t last_dropped_seq = 0;
-  bool wake_pending = false;  // a flush() is coming that will take the queue
-  std::weak_ptr<Connection> owner;
-
-  bool matches(const std::string& type) const {
-    return std::any_of(topics.begin(), topics.end(),
-                       [&](const std::string& t) { return type.starts_with(t); });
-  }
-};
-
-// Where answers go: a lone request's response, or one slot of a batch.
-// Thread-bound (I/O thread).
-class ResponseSink {
- public:
-  virtual ~ResponseSink() = default;
-  // nullopt: the slot was a notification and has nothing to say.
-  virtual void deliver(std::size_t slot, std::optional<json> response) = 0;
-};
-
-// Everything the server is; Server::Impl is this. Public members because it
-// is private to this file.
-class Core : public std::enable_shared_from_this<Core> {
- public:
-  explicit Core(ServerOptions options) : options_(std::move(options)), accept_retry_(io_) {
-    options_.event_buffer = std::max<std::size_t>(options_.event_buffer, 1);
-  }
-
-  Status listen();
-  void start();
-  void stop();
-  std::uint64_t publish(const std::string& type, json fields);
-
-  void accept();
-  void refuse(stream_protocol::socket socket);
-  void connectionClosed(std::uint64_t id);
-  void shutdownOnIoThread();
-
-  struct Method {
-    std::shared_ptr<const Handler> handler;
-    bool mutating = false;
-  };
-  std::optional<Method> findMethod(const std::string& name) const {
-    std::lock_guard lock(methods_mutex_);
-    auto it = methods_.find(name);
-    if (it == methods_.end()) return std::nullopt;
-    return it->second;
-  }
-
-  ServerOptions options_;
-  asio::io_context io_;
-  std::optional<asio::executor_work_guard<asio::io_context::executor_type>> work_;
-  std::optional<stream_protocol::acceptor> acceptor_;
-  asio::steady_timer accept_retry_;
-  std::thread thread_;
-  std::mutex lifecycle_mutex_;  // start() / stop()
-  bool stopped_ = false;
-  bool bound_ = false;
-  ino_t socket_ino_ = 0;  // to unlink only the file we created
-  dev_t socket_dev_ = 0;
-
-  mutable std::mutex methods_mutex_;
-  std::unordered_map<std::string, Method> methods_;
-  LockCheck lock_check_;                            // set before start()
-  std::function<void(std::uint64_t)> on_disconnect_;  // set before start()
-
-  // I/O thread only.
-  std::map<std::uint64_t, std::shared_ptr<Connection>> connections_;
-  std::uint64_t next_connection_ = 1;
-  std::atomic<std::size_t> connection_count_{0};
-
-  std::mutex events_mutex_;  // seq_, subscriptions_ and every Subscription
-  std::uint64_t seq_ = 0;
-  std::vector<std::shared_ptr<Subscription>> subscriptions_;
-
-  std::atomic<std::uint64_t> events_dropped_{0};
-  std::atomic<std::uint64_t> slow_closed_{0};
-  std::atomic<std::uint64_t> refused_{0};
-};
+Error unauthorized(const std::string& reason, const std::string& message) {
+  return makeError(ErrorCode::Unauthorized, reason, message);
+}
 
 // Answers a request once from any thread by posting to the I/O thread.
 // Without a sink (a notification) answers go nowhere.
 class ReplyImpl final : public Reply {
  public:
-  ReplyImpl(std::weak_ptr<Core> core, std::shared_ptr<ResponseSink> sink, std::size_t slot,
-            json id, std::string method)
-      : core_(std::move(core)), sink_(std::move(sink)), slot_(slot), id_(std::move(id)),
-        method_(std::move(method)) {}
+  ReplyImpl(std::weak_ptr<Core> core, std::shared_ptr<ResponseSink> sink, std::size_t slot, json id,
+            std::string method)
+      : core_(std::move(core)), sink_(std::move(sink)), slot_(slot), id_(std::move(id)), method_(std::move(method)) {}
 
   ~ReplyImpl() override {
     if (answered_.exchange(true) || !sink_) return;
     spdlog::error("protocol: {} (id {}) was dropped without an answer", method_, id_.dump());
-    send(errorResponse(id_, rpcError(detail::kInternalError, "unanswered",
+    send(errorResponse(id_, rpcError(kInternalError, "unanswered",
                                      "The daemon dropped this request without answering (a bug); "
                                      "see its log.",
                                      {{"method", method_}})));
   }
 
   void result(json result) override {
-    if (claim()) send(detail::resultResponse(id_, std::move(result)));
+    if (claim()) send(resultResponse(id_, std::move(result)));
   }
   void error(const Error& e) override {
     if (claim()) send(errorResponse(id_, toRpcError(e)));
@@ -207,8 +80,7 @@ class ReplyImpl final : public Reply {
  private:
   bool claim() {
     if (!answered_.exchange(true)) return true;
-    spdlog::warn("protocol: {} (id {}) answered twice; the second answer is ignored", method_,
-                 id_.dump());
+    spdlog::warn("protocol: {} (id {}) answered twice; the second answer is ignored", method_, id_.dump());
     return false;
   }
 
@@ -218,13 +90,12 @@ class ReplyImpl final : public Reply {
     if (!core) return;  // the server is gone; nobody to answer
     if (core->io_.get_executor().running_in_this_thread()) {
       // Answered inside the handler: deliver now, so the connection's
-      // pending-bytes backpressure sees it before the next line is read.
+      // pending-bytes backpressure sees it before the next message is read.
       auto sink = std::move(sink_);
       sink->deliver(slot_, std::move(response));
       return;
     }
-    asio::post(core->io_, [sink = std::move(sink_), slot = slot_,
-                           response = std::move(response)]() mutable {
+    asio::post(core->io_, [sink = std::move(sink_), slot = slot_, response = std::move(response)]() mutable {
       sink->deliver(slot, std::move(response));
     });
   }
@@ -235,59 +106,6 @@ class ReplyImpl final : public Reply {
   json id_;
   std::string method_;
   std::atomic<bool> answered_{false};
-};
-
-// One client. Thread-bound (I/O thread), except that publish() touches its
-// Subscription under the events mutex.
-class Connection : public std::enable_shared_from_this<Connection> {
- public:
-  Connection(Core& core, std::uint64_t id, stream_protocol::socket socket)
-      : core_(core), id_(id), socket_(std::move(socket)), chunk_(kReadChunk),
-        close_timer_(core.io_) {}
-
-  void start();
-  void sendResponse(std::string line);
-  void flush();
-  void close(std::string_view why);
-  bool closed() const { return closed_; }
-
- private:
-  void readMore();
-  void onRead(const boost::system::error_code& ec, std::size_t n);
-  void processLines();
-  void handleLine(std::string_view line);
-  void dispatch(const json& msg, const std::shared_ptr<ResponseSink>& sink, std::size_t slot);
-  json subscribe(const json& params);
-  json unsubscribe(const json& params);
-  void onWritten(const boost::system::error_code& ec);
-  void refuseLongLine();
-  void closeAfterFlush();
-  void dropSubscription();
-  bool overPendingHalf() const { return pending_bytes_ > core_.options_.max_pending_bytes / 2; }
-
-  Core& core_;
-  const std::uint64_t id_;
-  stream_protocol::socket socket_;
-  std::vector<char> chunk_;
-  std::string in_;             // bytes read and not yet consumed: at most one partial line
-  std::size_t scan_from_ = 0;  // in_[0, scan_from_) is known to hold no '\n'
-  bool reading_ = false;
-  bool read_paused_ = false;   // too many unwritten responses; resumes as they drain
-  bool closing_ = false;       // write what is queued, then close
-  bool closed_ = false;
-
-  std::shared_ptr<ResponseSink> single_sink_;
-  std::shared_ptr<Subscription> subscription_;
-
-  std::deque<std::string> responses_;
-  std::size_t pending_bytes_ = 0;  // responses queued or being written
-  bool writing_ = false;
-  std::vector<std::string> inflight_responses_;
-  std::size_t inflight_response_bytes_ = 0;
-  std::string inflight_notice_;
-  std::vector<std::shared_ptr<const std::string>> inflight_events_;
-  std::vector<asio::const_buffer> buffers_;
-  asio::steady_timer close_timer_;
 };
 
 class SingleSink final : public ResponseSink {
@@ -306,8 +124,7 @@ class SingleSink final : public ResponseSink {
 // once every element has answered; nothing if all were notifications.
 class BatchSink final : public ResponseSink {
  public:
-  BatchSink(std::weak_ptr<Connection> conn, std::size_t n)
-      : conn_(std::move(conn)), slots_(n), remaining_(n) {}
+  BatchSink(std::weak_ptr<Connection> conn, std::size_t n) : conn_(std::move(conn)), slots_(n), remaining_(n) {}
   void deliver(std::size_t slot, std::optional<json> response) override {
     slots_.at(slot) = std::move(response);
     if (--remaining_ > 0) return;
@@ -324,113 +141,105 @@ class BatchSink final : public ResponseSink {
   std::size_t remaining_;
 };
 
+bool isBlank(std::string_view s) {
+  return std::all_of(s.begin(), s.end(), [](char c) { return c == ' ' || c == '\t' || c == '\r' || c == '\n'; });
+}
+
+// Appends params.topics (if present) to `out`, "*" read as "" (everything);
+// false when it is not an array of strings.
+bool parseTopics(const json& params, std::vector<std::string>& out) {
+  auto it = params.find("topics");
+  if (it == params.end()) return true;
+  if (!it->is_array() || !std::all_of(it->begin(), it->end(), [](const json& t) { return t.is_string(); }))
+    return false;
+  for (const auto& t : *it) out.push_back(t == "*" ? std::string() : t.get<std::string>());
+  return true;
+}
+
+json topicsError() {
+  return {{"error", rpcError(kInvalidParams, "wrong_type", "\"topics\" must be an array of strings.",
+                             {{"field", "topics"}})}};
+}
+
+}  // namespace
+
+std::int64_t monotonicNs() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+
 // ---- Connection ------------------------------------------------------------
+
+Connection::Connection(Core& core, std::uint64_t id, std::shared_ptr<ListenerSlot> slot, Role role,
+                       std::string peer)
+    : core_(core), id_(id), slot_(std::move(slot)), role_(role), peer_(std::move(peer)),
+      close_timer_(core.io_), login_timer_(core.io_) {}
+
+std::size_t Connection::maxMessageBytes() const { return core_.options_.max_line_bytes; }
+std::size_t Connection::maxPendingBytes() const { return core_.options_.max_pending_bytes; }
 
 void Connection::start() {
   single_sink_ = std::make_shared<SingleSink>(weak_from_this());
-  readMore();
-}
-
-void Connection::readMore() {
-  if (closed_ || closing_ || reading_ || read_paused_) return;
-  // Never hold more than one line's limit plus its '\n': a line that has not
-  // ended by then is refused without reading the rest of it.
-  const std::size_t limit = core_.options_.max_line_bytes + 1;
-  const std::size_t room = limit > in_.size() ? limit - in_.size() : 0;
-  if (room == 0) return;  // processLines() has already refused the line
-  reading_ = true;
-  socket_.async_read_some(asio::buffer(chunk_.data(), std::min(room, chunk_.size())),
-                          [self = shared_from_this()](const boost::system::error_code& ec, std::size_t n) {
-                            self->onRead(ec, n);
-                          });
-}
-
-void Connection::onRead(const boost::system::error_code& ec, std::size_t n) {
-  reading_ = false;
-  if (closed_) return;
-  if (ec) {
-    // EOF or reset, possibly mid-line: the partial line is simply discarded.
-    close(ec == asio::error::eof ? "closed by the client" : ec.message());
-    return;
+  if (role_ == Role::kNone) {
+    login_timer_.expires_after(core_.options_.login_timeout);
+    login_timer_.async_wait([self = shared_from_this()](const error_code& ec) {
+      if (ec || self->closed_ || self->role_ != Role::kNone) return;
+      spdlog::info("protocol: {} connection {} from {} did not log in within {} ms; closing it",
+                   self->transportName(), self->id_, self->peer_, self->core_.options_.login_timeout.count());
+      self->sendResponse(toLine(errorResponse(
+          nullptr, toRpcError(unauthorized("login_required", "No auth.login within " +
+                                                                 std::to_string(self->core_.options_.login_timeout.count()) +
+                                                                 " ms; the connection is closed.")))));
+      self->closeAfterFlush();
+    });
   }
-  in_.append(chunk_.data(), n);
-  processLines();
+  startTransport();
 }
 
-void Connection::processLines() {
-  std::size_t start = 0;
-  bool found_all = true;  // stopped because no '\n' is left (not paused/closed)
-  while (!closed_ && !closing_) {
-    if (overPendingHalf()) {
-      read_paused_ = true;
-      found_all = false;
-      break;
-    }
-    const std::size_t nl = in_.find('\n', std::max(start, scan_from_));
-    if (nl == std::string::npos) break;
-    const std::string_view line(in_.data() + start, nl - start);
-    start = nl + 1;
-    scan_from_ = 0;
-    if (line.size() > core_.options_.max_line_bytes) {
-      // Unreachable while reads stop at the limit; kept so the rule holds alone.
-      refuseLongLine();
-      return;
-    }
-    handleLine(line);
-  }
-  if (closed_) return;
-  in_.erase(0, start);
-  // A 1 MiB line once must not pin 1 MiB per idle connection for ever.
-  if (in_.empty() && in_.capacity() > 4 * kReadChunk) in_.shrink_to_fit();
-  scan_from_ = found_all ? in_.size() : 0;
-  if (!closing_ && in_.size() > core_.options_.max_line_bytes &&
-      in_.find('\n') == std::string::npos) {
-    refuseLongLine();
-    return;
-  }
-  readMore();
+json Connection::describe() const {
+  json j = {{"id", id_},
+            {"transport", transportName()},
+            {"role", toString(role_)},
+            {"age_s", std::chrono::duration<double>(std::chrono::steady_clock::now() - opened_).count()}};
+  if (!peer_.empty()) j["peer"] = peer_;
+  return j;
 }
 
-void Connection::refuseLongLine() {
-  spdlog::warn("protocol: connection {} sent a line over {} bytes; closing it", id_,
-               core_.options_.max_line_bytes);
-  in_.clear();
-  in_.shrink_to_fit();
-  sendResponse(toLine(errorResponse(
-      nullptr, rpcError(detail::kInvalidRequest, "message_too_large",
-                        "Message longer than " + std::to_string(core_.options_.max_line_bytes) +
-                            " bytes; the connection is closed."))));
+void Connection::refuseTooLarge() {
+  spdlog::warn("protocol: {} connection {} sent a message over {} bytes; closing it", transportName(), id_,
+               maxMessageBytes());
+  sendResponse(toLine(errorResponse(nullptr, rpcError(kInvalidRequest, "message_too_large",
+                                                      "Message longer than " + std::to_string(maxMessageBytes()) +
+                                                          " bytes; the connection is closed."))));
   closeAfterFlush();
 }
 
-void Connection::handleLine(std::string_view line) {
+void Connection::handleMessage(std::string_view line) {
   if (!line.empty() && line.back() == '\r') line.remove_suffix(1);
   if (isBlank(line)) return;
   json msg = json::parse(line.begin(), line.end(), nullptr, /*allow_exceptions=*/false);
   if (msg.is_discarded()) {
-    single_sink_->deliver(0, errorResponse(nullptr, rpcError(detail::kParseError, "invalid_json",
-                                                             "The line is not valid JSON.")));
+    single_sink_->deliver(0, errorResponse(nullptr, rpcError(kParseError, "invalid_json", "The line is not valid JSON.")));
     return;
   }
   if (msg.is_array()) {
     if (msg.empty()) {
-      single_sink_->deliver(0, errorResponse(nullptr, rpcError(detail::kInvalidRequest,
-                                                               "not_jsonrpc", "Empty batch.")));
+      single_sink_->deliver(0, errorResponse(nullptr, rpcError(kInvalidRequest, "not_jsonrpc", "Empty batch.")));
       return;
     }
     auto batch = std::make_shared<BatchSink>(weak_from_this(), msg.size());
-    for (std::size_t i = 0; i < msg.size(); ++i) dispatch(msg[i], batch, i);
+    for (std::size_t i = 0; i < msg.size(); ++i) dispatch(msg[i], batch, i, true);
     return;
   }
-  dispatch(msg, single_sink_, 0);
+  dispatch(msg, single_sink_, 0, false);
 }
 
-void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& sink,
-                          std::size_t slot) {
+void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& sink, std::size_t slot,
+                          bool in_batch) {
   // Invalid requests are always answered (id null unless it was usable);
   // errors about a valid notification are not (JSON-RPC 2.0 section 4.1).
   auto invalid = [&](const json& id, const std::string& message) {
-    sink->deliver(slot, errorResponse(id, rpcError(detail::kInvalidRequest, "not_jsonrpc", message)));
+    sink->deliver(slot, errorResponse(id, rpcError(kInvalidRequest, "not_jsonrpc", message)));
   };
   if (!msg.is_object()) return invalid(nullptr, "A request must be a JSON object.");
 
@@ -449,35 +258,47 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
   const std::string& method = mit->get_ref<const std::string&>();
 
   auto answerError = [&](json error) {
-    sink->deliver(slot, has_id ? std::optional<json>(errorResponse(id, std::move(error)))
-                               : std::nullopt);
+    sink->deliver(slot, has_id ? std::optional<json>(errorResponse(id, std::move(error))) : std::nullopt);
+  };
+  auto answerResult = [&](json result) {
+    sink->deliver(slot, has_id ? std::optional<json>(resultResponse(id, std::move(result))) : std::nullopt);
   };
 
   static const json kNoParams = json::object();
   const json* params = &kNoParams;
   if (auto pit = msg.find("params"); pit != msg.end()) {
     if (pit->is_array())
-      return answerError(rpcError(detail::kInvalidParams, "wrong_type",
-                                  "Params must be named (a JSON object), not an array.",
+      return answerError(rpcError(kInvalidParams, "wrong_type", "Params must be named (a JSON object), not an array.",
                                   {{"field", "params"}}));
     if (!pit->is_object()) return invalid(id, "\"params\" must be an object.");
     params = &*pit;
   }
 
+  if (method == kLogin) return login(id, has_id, *params, sink, slot, in_batch);
+  // Before a login nothing else is even looked up: an unknown method and a
+  // known one get the same answer.
+  if (role_ == Role::kNone)
+    return answerError(toRpcError(unauthorized(
+        "login_required", "Log in first: call auth.login {token} (a token from the daemon's tokens file).")));
+
   if (method == kSubscribe || method == kUnsubscribe) {
     json result = method == kSubscribe ? subscribe(*params) : unsubscribe(*params);
     if (result.contains("error")) return answerError(std::move(result["error"]));
-    sink->deliver(slot, has_id ? std::optional<json>(detail::resultResponse(id, std::move(result)))
-                               : std::nullopt);
-    return;
+    return answerResult(std::move(result));
   }
+  if (method == kConnections) return answerResult({{"connections", core_.connectionList()}, {"you", id_}});
 
   auto m = core_.findMethod(method);
   if (!m)
-    return answerError(rpcError(detail::kMethodNotFound, "unknown_method",
-                                "Unknown method \"" + method + "\".", {{"method", method}}));
+    return answerError(rpcError(kMethodNotFound, "unknown_method", "Unknown method \"" + method + "\".",
+                                {{"method", method}}));
 
-  if (m->mutating && core_.lock_check_) {
+  if (m->access != Access::kRead && role_ != Role::kOperator)
+    return answerError(toRpcError(unauthorized(
+        "read_only", "This connection is logged in as a viewer, which may not call " + method +
+                         "; log in with an operator token to change anything.")));
+
+  if (m->access == Access::kChange && core_.lock_check_) {
     std::optional<Error> refused;
     try {
       refused = core_.lock_check_(*params);
@@ -488,12 +309,11 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
     if (refused) return answerError(toRpcError(*refused));
   }
 
-  auto reply = std::make_shared<ReplyImpl>(core_.weak_from_this(), has_id ? sink : nullptr, slot,
-                                           id, method);
+  auto reply = std::make_shared<ReplyImpl>(core_.weak_from_this(), has_id ? sink : nullptr, slot, id, method);
   // A notification's batch slot is settled now; its handler still runs.
   if (!has_id) sink->deliver(slot, std::nullopt);
   std::weak_ptr<Reply> weak_reply = reply;
-  Call call{id_, method, *params, std::move(reply)};
+  Call call{id_, method, *params, std::move(reply), role_};
   try {
     (*m->handler)(call);
   } catch (const std::exception& e) {
@@ -507,20 +327,55 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
   }
 }
 
-// Appends params.topics (if present) to `out`, "*" read as "" (everything);
-// false when it is not an array of strings.
-bool parseTopics(const json& params, std::vector<std::string>& out) {
-  auto it = params.find("topics");
-  if (it == params.end()) return true;
-  if (!it->is_array() || !std::all_of(it->begin(), it->end(), [](const json& t) { return t.is_string(); }))
-    return false;
-  for (const auto& t : *it) out.push_back(t == "*" ? std::string() : t.get<std::string>());
-  return true;
-}
-
-json topicsError() {
-  return {{"error", rpcError(detail::kInvalidParams, "wrong_type", "\"topics\" must be an array of strings.",
-                             {{"field", "topics"}})}};
+// auth.login {token} -> {role}. A wrong token is answered late (the slow-down
+// of docs/protocol.md) and input waits meanwhile, so guesses cannot be
+// pipelined; in a batch it is refused outright for the same reason.
+void Connection::login(const json& id, bool has_id, const json& params, const std::shared_ptr<ResponseSink>& sink,
+                       std::size_t slot, bool in_batch) {
+  auto answer = [sink, slot, id, has_id](std::optional<json> error, json result) {
+    if (!has_id) return sink->deliver(slot, std::nullopt);
+    sink->deliver(slot, error ? errorResponse(id, std::move(*error)) : resultResponse(id, std::move(result)));
+  };
+  if (in_batch)
+    return answer(rpcError(kInvalidRequest, "not_jsonrpc", "auth.login must be sent on its own, not in a batch."), {});
+  auto it = params.find("token");
+  if (it == params.end())
+    return answer(toRpcError(paramError("token", "missing", "auth.login needs {token}.")), {});
+  if (!it->is_string())
+    return answer(toRpcError(paramError("token", "wrong_type", "\"token\" must be a string.")), {});
+  const auto role = core_.options_.tokens ? core_.options_.tokens->check(it->get_ref<const std::string&>())
+                                          : std::nullopt;
+  if (role) {
+    role_ = *role;
+    login_failures_ = 0;
+    login_timer_.cancel();
+    spdlog::info("protocol: {} connection {}{}{} logged in as {}", transportName(), id_, peer_.empty() ? "" : " from ",
+                 peer_, toString(role_));
+    return answer(std::nullopt, {{"role", toString(role_)}, {"connection", id_}});
+  }
+  ++core_.logins_failed_;
+  ++login_failures_;
+  const int peer_failures = peer_.empty() ? 0 : core_.noteLoginFailure(peer_);
+  const auto delay = core_.loginDelay(std::max(login_failures_, peer_failures));
+  // The token is never logged, not even in part.
+  spdlog::warn("protocol: {} connection {}{}{}: wrong token (failure {} here, {} from that address); answering in {} ms",
+               transportName(), id_, peer_.empty() ? "" : " from ", peer_, login_failures_, peer_failures,
+               delay.count());
+  login_wait_ = true;
+  auto timer = std::make_shared<asio::steady_timer>(core_.io_, delay);
+  timer->async_wait([self = shared_from_this(), timer, answer](const error_code&) {
+    self->login_wait_ = false;
+    if (self->closed_) return;
+    answer(toRpcError(unauthorized("bad_token", "That token is not valid here; check the tokens file of the daemon.")),
+           {});
+    if (self->login_failures_ >= self->core_.options_.max_login_failures) {
+      spdlog::warn("protocol: {} connection {}: {} failed logins; closing it", self->transportName(), self->id_,
+                   self->login_failures_);
+      self->closeAfterFlush();
+      return;
+    }
+    self->pumpInput();
+  });
 }
 
 // {topics?: [prefix, ...]}: adds prefixes ("" or "*" = everything).
@@ -564,10 +419,10 @@ void Connection::sendResponse(std::string line) {
   if (closed_) return;
   // One response of any size may go out to a client that keeps up; a client
   // with responses already waiting is cut off once they pass the cap.
-  if (pending_bytes_ > 0 && pending_bytes_ + line.size() > core_.options_.max_pending_bytes) {
+  if (pending_bytes_ > 0 && pending_bytes_ + line.size() > maxPendingBytes()) {
     ++core_.slow_closed_;
-    spdlog::warn("protocol: connection {} does not read its responses ({} bytes waiting); closing it",
-                 id_, pending_bytes_);
+    spdlog::warn("protocol: {} connection {} does not read its responses ({} bytes waiting); closing it",
+                 transportName(), id_, pending_bytes_);
     close("too many unread responses");
     return;
   }
@@ -578,7 +433,7 @@ void Connection::sendResponse(std::string line) {
 
 void Connection::flush() {
   if (writing_ || closed_) return;
-  buffers_.clear();
+  out_.clear();
   inflight_response_bytes_ = 0;
   while (!responses_.empty()) {
     inflight_responses_.push_back(std::move(responses_.front()));
@@ -595,55 +450,51 @@ void Connection::flush() {
     subscription_->wake_pending = false;
   }
   for (const auto& r : inflight_responses_) {
-    buffers_.push_back(asio::buffer(r));
+    out_.emplace_back(r);
     inflight_response_bytes_ += r.size();
   }
   if (dropped > 0) {
     // No new seq (it would be a gap on every other connection): it carries
     // the last dropped seq, so seq never goes backwards on this connection.
-    const auto now = std::chrono::system_clock::now();
     inflight_notice_ = toLine({{"jsonrpc", "2.0"},
                                {"method", "event"},
                                {"params",
                                 {{"seq", last_dropped},
-                                 {"time", isoUtc(now)},
+                                 {"time", isoUtc(std::chrono::system_clock::now())},
                                  {"time_ns", monotonicNs()},
                                  {"type", "events.dropped"},
                                  {"count", dropped},
                                  {"last_seq", last_dropped}}}});
-    buffers_.push_back(asio::buffer(inflight_notice_));
+    out_.emplace_back(inflight_notice_);
   }
   for (auto& e : events) {
     inflight_events_.push_back(std::move(e.line));
-    buffers_.push_back(asio::buffer(*inflight_events_.back()));
+    out_.emplace_back(*inflight_events_.back());
   }
-  if (buffers_.empty()) {
+  if (out_.empty()) {
     if (closing_) close("closed after its last response");
     return;
   }
   writing_ = true;
-  asio::async_write(socket_, buffers_,
-                    [self = shared_from_this()](const boost::system::error_code& ec, std::size_t) {
-                      self->onWritten(ec);
-                    });
+  writeMessages(out_);
 }
 
-void Connection::onWritten(const boost::system::error_code& ec) {
+void Connection::onWritten(const error_code& ec) {
   writing_ = false;
   pending_bytes_ -= inflight_response_bytes_;
   inflight_response_bytes_ = 0;
   inflight_responses_.clear();
   inflight_events_.clear();
   inflight_notice_.clear();
+  out_.clear();
   if (closed_) return;
   if (ec) {
     // EPIPE / ECONNRESET: the client went away mid-write. Only it is affected.
     close(ec.message());
     return;
   }
-  if (read_paused_ && !overPendingHalf()) {
-    read_paused_ = false;
-    processLines();
+  if (!inputBlocked()) {
+    pumpInput();
     if (closed_) return;
   }
   flush();
@@ -654,7 +505,7 @@ void Connection::closeAfterFlush() {
   closing_ = true;
   dropSubscription();
   close_timer_.expires_after(kCloseGrace);
-  close_timer_.async_wait([self = shared_from_this()](const boost::system::error_code& ec) {
+  close_timer_.async_wait([self = shared_from_this()](const error_code& ec) {
     if (!ec) self->close("did not read its last response");
   });
   flush();
@@ -672,33 +523,36 @@ void Connection::close(std::string_view why) {
   if (closed_) return;
   auto self = shared_from_this();  // connectionClosed() drops the server's reference
   closed_ = true;
-  spdlog::debug("protocol: connection {} closed: {}", id_, why);
+  spdlog::debug("protocol: {} connection {} closed: {}", transportName(), id_, why);
   dropSubscription();
-  boost::system::error_code ignored;
   close_timer_.cancel();
-  socket_.shutdown(asio::socket_base::shutdown_both, ignored);
-  socket_.close(ignored);
+  login_timer_.cancel();
+  closeTransport();
   responses_.clear();
   core_.connectionClosed(id_);
+  slot_.reset();
 }
 
 // ---- Core ------------------------------------------------------------------
 
-Status Core::listen() {
+Core::Core(ServerOptions options) : options_(std::move(options)), accept_retry_(io_) {
+  options_.event_buffer = std::max<std::size_t>(options_.event_buffer, 1);
+  options_.file_workers = std::max<std::size_t>(options_.file_workers, 1);
+}
+
+Status Core::listenUnix() {
   const std::string& path = options_.socket_path;
   if (path.empty()) return paramError("socket_path", "missing", "No socket path given.");
   if (path.size() >= sizeof(sockaddr_un::sun_path))
     return paramError("socket_path", "too_long",
-                      "Socket path " + path + " is longer than " +
-                          std::to_string(sizeof(sockaddr_un::sun_path) - 1) + " bytes.");
-  if (acceptor_) return makeError(ErrorCode::NotAllowed, "already_listening", "Already listening.");
+                      "Socket path " + path + " is longer than " + std::to_string(sizeof(sockaddr_un::sun_path) - 1) +
+                          " bytes.");
 
   namespace fs = std::filesystem;
   const fs::path parent = fs::path(path).parent_path();
   if (!parent.empty()) {
     std::error_code ec;
-    if (fs::create_directories(parent, ec))
-      fs::permissions(parent, fs::perms(0755), ec);
+    if (fs::create_directories(parent, ec)) fs::permissions(parent, fs::perms(0755), ec);
     if (ec)
       return makeError(ErrorCode::Storage, "io_error",
                        "Cannot create the socket directory " + parent.string() + ": " + ec.message() + ".");
@@ -718,7 +572,7 @@ Status Core::listen() {
     spdlog::info("protocol: replaced stale socket {}", path);
   }
 
-  boost::system::error_code ec;
+  error_code ec;
   stream_protocol::acceptor acceptor(io_);
   acceptor.open(stream_protocol(), ec);
   if (!ec) setCloexec(acceptor.native_handle());
@@ -726,15 +580,12 @@ Status Core::listen() {
   if (ec == asio::error::address_in_use)
     return makeError(ErrorCode::NotAllowed, "socket_in_use",
                      "another polarigd is running on " + path + "; stop it or choose another --socket.");
-  if (ec)
-    return makeError(ErrorCode::Storage, "io_error",
-                     "Cannot bind the socket " + path + ": " + ec.message() + ".");
+  if (ec) return makeError(ErrorCode::Storage, "io_error", "Cannot bind the socket " + path + ": " + ec.message() + ".");
   // Before listen(), so nobody connects while the mode is still the umask's.
   if (::chmod(path.c_str(), 0660) != 0) {
     const int err = errno;
     ::unlink(path.c_str());
-    return makeError(ErrorCode::Storage, "io_error",
-                     "Cannot set mode 0660 on " + path + ": " + std::strerror(err) + ".");
+    return makeError(ErrorCode::Storage, "io_error", "Cannot set mode 0660 on " + path + ": " + std::strerror(err) + ".");
   }
   if (::lstat(path.c_str(), &st) == 0) {
     socket_ino_ = st.st_ino;
@@ -745,19 +596,77 @@ Status Core::listen() {
   if (ec) {
     ::unlink(path.c_str());
     bound_ = false;
-    return makeError(ErrorCode::Storage, "io_error",
-                     "Cannot listen on " + path + ": " + ec.message() + ".");
+    return makeError(ErrorCode::Storage, "io_error", "Cannot listen on " + path + ": " + ec.message() + ".");
   }
-  acceptor_.emplace(std::move(acceptor));
+  unix_acceptor_.emplace(std::move(acceptor));
+  unix_listener_.address = path;
   spdlog::info("protocol: listening on {}", path);
+  return {};
+}
+
+Status Core::listenTcp(const ListenAddress& a, std::optional<asio::ip::tcp::acceptor>& out, std::string& bound) {
+  const std::string where = (a.field.empty() ? std::string("listener") : a.field) + " " + a.host + ":" +
+                            std::to_string(a.port);
+  error_code ec;
+  const auto address = asio::ip::make_address(a.host, ec);
+  if (ec || a.port < 0 || a.port > 65535)
+    return makeError(ErrorCode::InvalidParams, "bad_address", where + ": not an IP address and port.");
+  asio::ip::tcp::endpoint endpoint(address, static_cast<unsigned short>(a.port));
+  asio::ip::tcp::acceptor acceptor(io_);
+  acceptor.open(endpoint.protocol(), ec);
+  if (!ec) setCloexec(acceptor.native_handle());
+  if (!ec) acceptor.set_option(asio::socket_base::reuse_address(true), ec);
+  if (!ec) acceptor.bind(endpoint, ec);
+  if (!ec) acceptor.listen(asio::socket_base::max_listen_connections, ec);
+  if (ec) return makeError(ErrorCode::NotAllowed, "cannot_listen", where + ": cannot listen: " + ec.message() + ".");
+  const auto local = acceptor.local_endpoint(ec);
+  bound = (local.address().is_v6() ? "[" + local.address().to_string() + "]" : local.address().to_string()) + ":" +
+          std::to_string(local.port());
+  if (!local.address().is_loopback())
+    spdlog::warn("protocol: {} listens on {}, reachable from other machines (as configured)", a.field, bound);
+  out.emplace(std::move(acceptor));
+  return {};
+}
+
+Status Core::listen() {
+  if (unix_acceptor_) return makeError(ErrorCode::NotAllowed, "already_listening", "Already listening.");
+  if (auto st = listenUnix(); !st) return st;
+  auto undo = [this] {
+    error_code ignored;
+    if (unix_acceptor_) unix_acceptor_->close(ignored);
+    unix_acceptor_.reset();
+    if (tcp_acceptor_) tcp_acceptor_->close(ignored);
+    tcp_acceptor_.reset();
+    if (bound_) ::unlink(options_.socket_path.c_str());
+    bound_ = false;
+  };
+  if (options_.tcp) {
+    if (auto st = listenTcp(*options_.tcp, tcp_acceptor_, tcp_address_); !st) {
+      undo();
+      return st;
+    }
+    tcp_listener_.address = tcp_address_;
+    spdlog::info("protocol: listening on tcp://{} (JSON-RPC lines, auth.login first)", tcp_address_);
+  }
+  if (options_.http) {
+    if (auto st = listenTcp(*options_.http, http_acceptor_, http_address_); !st) {
+      undo();
+      return st;
+    }
+    http_listener_.address = http_address_;
+    file_pool_.emplace(options_.file_workers);
+    spdlog::info("protocol: listening on http://{} (console at /, WebSocket at /rpc, files at /files)", http_address_);
+  }
   return {};
 }
 
 void Core::start() {
   std::lock_guard lock(lifecycle_mutex_);
-  if (!acceptor_ || thread_.joinable() || stopped_) return;
+  if (!unix_acceptor_ || thread_.joinable() || stopped_) return;
   work_.emplace(io_.get_executor());
-  accept();
+  acceptUnix();
+  if (tcp_acceptor_) acceptTcp();
+  if (http_acceptor_) acceptHttp();
   thread_ = std::thread([this] {
     for (;;) {
       try {
@@ -771,44 +680,122 @@ void Core::start() {
   });
 }
 
-void Core::accept() {
-  acceptor_->async_accept([this](const boost::system::error_code& ec, stream_protocol::socket socket) {
-    if (ec == asio::error::operation_aborted || !acceptor_->is_open()) return;
-    if (ec) {
-      spdlog::warn("protocol: accept failed: {}; retrying", ec.message());
-      accept_retry_.expires_after(kAcceptRetry);
-      accept_retry_.async_wait([this](const boost::system::error_code& wait_ec) {
-        if (!wait_ec) accept();
-      });
-      return;
-    }
-    setCloexec(socket.native_handle());
-    if (connections_.size() >= options_.max_connections) {
-      refuse(std::move(socket));
-    } else {
-      const std::uint64_t id = next_connection_++;
-      auto conn = std::make_shared<Connection>(*this, id, std::move(socket));
-      connections_.emplace(id, conn);
-      connection_count_ = connections_.size();
-      spdlog::debug("protocol: connection {} opened", id);
-      conn->start();
-    }
-    accept();
+void Core::retryAccept(void (Core::*again)()) {
+  accept_retry_.expires_after(kAcceptRetry);
+  accept_retry_.async_wait([this, again](const error_code& wait_ec) {
+    if (!wait_ec) (this->*again)();
   });
 }
 
-void Core::refuse(stream_protocol::socket socket) {
-  ++refused_;
-  spdlog::warn("protocol: refusing a connection: {} already open", options_.max_connections);
-  const std::string line = toLine(errorResponse(
-      nullptr, rpcError(detail::kNotAllowed, "too_many_connections",
-                        "Too many clients are connected (" + std::to_string(options_.max_connections) +
-                            "); close one and try again.")));
-  // Best effort and never blocking: the line fits any socket buffer.
-  [[maybe_unused]] const auto sent =
-      ::send(socket.native_handle(), line.data(), line.size(), MSG_NOSIGNAL | MSG_DONTWAIT);
-  boost::system::error_code ignored;
-  socket.close(ignored);
+void Core::adopt(const std::shared_ptr<Connection>& conn) {
+  connections_.emplace(conn->id(), conn);
+  connection_count_ = connections_.size();
+  spdlog::debug("protocol: connection {} opened", conn->id());
+  conn->start();
+}
+
+void Core::acceptUnix() {
+  unix_acceptor_->async_accept([this](const error_code& ec, stream_protocol::socket socket) {
+    if (ec == asio::error::operation_aborted || !unix_acceptor_->is_open()) return;
+    if (ec) {
+      spdlog::warn("protocol: accept failed: {}; retrying", ec.message());
+      return retryAccept(&Core::acceptUnix);
+    }
+    setCloexec(socket.native_handle());
+    if (unix_listener_.open >= options_.max_connections) {
+      ++refused_;
+      ++unix_listener_.refused;
+      spdlog::warn("protocol: refusing a connection on the Unix socket: {} already open", options_.max_connections);
+      refuseStream(socket.native_handle(), options_.max_connections, false);
+    } else {
+      adopt(makeUnixConnection(*this, std::move(socket), std::make_shared<ListenerSlot>(unix_listener_)));
+    }
+    acceptUnix();
+  });
+}
+
+namespace {
+std::string peerName(const asio::ip::tcp::socket& s) {
+  error_code ec;
+  const auto ep = s.remote_endpoint(ec);
+  if (ec) return "?";
+  return ep.address().to_string();  // the port is left out: failures count per address
+}
+}  // namespace
+
+void Core::acceptTcp() {
+  tcp_acceptor_->async_accept([this](const error_code& ec, asio::ip::tcp::socket socket) {
+    if (ec == asio::error::operation_aborted || !tcp_acceptor_->is_open()) return;
+    if (ec) {
+      spdlog::warn("protocol: tcp accept failed: {}; retrying", ec.message());
+      return retryAccept(&Core::acceptTcp);
+    }
+    setCloexec(socket.native_handle());
+    error_code ignored;
+    socket.set_option(asio::ip::tcp::no_delay(true), ignored);  // events are small and wanted now
+    if (tcp_listener_.open >= options_.max_connections) {
+      ++refused_;
+      ++tcp_listener_.refused;
+      spdlog::warn("protocol: refusing a TCP connection from {}: {} already open", peerName(socket),
+                   options_.max_connections);
+      refuseStream(socket.native_handle(), options_.max_connections, false);
+    } else {
+      auto peer = peerName(socket);
+      adopt(makeTcpConnection(*this, std::move(socket), std::make_shared<ListenerSlot>(tcp_listener_), peer));
+    }
+    acceptTcp();
+  });
+}
+
+void Core::acceptHttp() {
+  http_acceptor_->async_accept([this](const error_code& ec, asio::ip::tcp::socket socket) {
+    if (ec == asio::error::operation_aborted || !http_acceptor_->is_open()) return;
+    if (ec) {
+      spdlog::warn("protocol: http accept failed: {}; retrying", ec.message());
+      return retryAccept(&Core::acceptHttp);
+    }
+    setCloexec(socket.native_handle());
+    error_code ignored;
+    socket.set_option(asio::ip::tcp::no_delay(true), ignored);
+    if (http_listener_.open >= options_.max_connections) {
+      ++refused_;
+      ++http_listener_.refused;
+      spdlog::warn("protocol: refusing an HTTP connection from {}: {} already open", peerName(socket),
+                   options_.max_connections);
+      refuseStream(socket.native_handle(), options_.max_connections, true);
+    } else {
+      auto peer = peerName(socket);
+      startHttpSession(*this, std::move(socket), std::make_shared<ListenerSlot>(http_listener_), peer);
+    }
+    acceptHttp();
+  });
+}
+
+int Core::noteLoginFailure(const std::string& peer) {
+  const auto now = std::chrono::steady_clock::now();
+  if (login_failures_.size() >= kMaxTrackedPeers && !login_failures_.count(peer)) {
+    // Forget the stalest address; a flood of new addresses cannot grow this.
+    auto oldest = std::min_element(login_failures_.begin(), login_failures_.end(),
+                                   [](const auto& a, const auto& b) { return a.second.last < b.second.last; });
+    login_failures_.erase(oldest);
+  }
+  auto& f = login_failures_[peer];
+  if (now - f.last > options_.login_failure_window) f.count = 0;
+  ++f.count;
+  f.last = now;
+  return f.count;
+}
+
+std::chrono::milliseconds Core::loginDelay(int failures) const {
+  auto d = options_.login_delay_base;
+  for (int i = 1; i < failures && d < options_.login_delay_max; ++i) d *= 2;
+  return std::min(d, options_.login_delay_max);
+}
+
+json Core::connectionList() const {
+  json list = json::array();
+  for (const auto& [id, conn] : connections_) list.push_back(conn->describe());
+  return list;
 }
 
 void Core::connectionClosed(std::uint64_t id) {
@@ -823,8 +810,10 @@ void Core::connectionClosed(std::uint64_t id) {
 }
 
 void Core::shutdownOnIoThread() {
-  boost::system::error_code ignored;
-  if (acceptor_) acceptor_->close(ignored);
+  error_code ignored;
+  if (unix_acceptor_) unix_acceptor_->close(ignored);
+  if (tcp_acceptor_) tcp_acceptor_->close(ignored);
+  if (http_acceptor_) http_acceptor_->close(ignored);
   accept_retry_.cancel();
   auto open = connections_;  // close() erases from connections_
   for (auto& [id, conn] : open) conn->close("server stopping");
@@ -842,6 +831,7 @@ void Core::stop() {
   } else {
     shutdownOnIoThread();
   }
+  if (file_pool_) file_pool_->join();
   struct stat st {};
   // Unlink only our own file: a successor may already have replaced it.
   if (bound_ && ::lstat(options_.socket_path.c_str(), &st) == 0 && st.st_ino == socket_ino_ &&
@@ -856,8 +846,7 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   if (fields.is_object()) {
     params = std::move(fields);
   } else {
-    if (!fields.is_null())
-      spdlog::warn("protocol: event {} fields are not an object; sent without them", type);
+    if (!fields.is_null()) spdlog::warn("protocol: event {} fields are not an object; sent without them", type);
     params = json::object();
   }
   params["type"] = type;
@@ -898,11 +887,11 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   return seq;
 }
 
-}  // namespace
+}  // namespace detail
 
 // ---- Server ----------------------------------------------------------------
 
-struct Server::Impl : Core {
+struct Server::Impl : detail::Core {
   using Core::Core;
 };
 
@@ -911,19 +900,33 @@ Server::Server(ServerOptions options) : impl_(std::make_shared<Impl>(std::move(o
 Server::~Server() { stop(); }
 
 void Server::addMethod(const std::string& name, Handler handler, bool mutating) {
-  if (name == kSubscribe || name == kUnsubscribe) {
+  addMethod(name, std::move(handler), mutating ? Access::kChange : Access::kRead);
+}
+
+void Server::addMethod(const std::string& name, Handler handler, Access access) {
+  if (name == detail::kSubscribe || name == detail::kUnsubscribe || name == detail::kLogin ||
+      name == detail::kConnections) {
     spdlog::warn("protocol: {} is built in; not replaced", name);
     return;
   }
   std::lock_guard lock(impl_->methods_mutex_);
-  impl_->methods_[name] = {std::make_shared<const Handler>(std::move(handler)), mutating};
+  impl_->methods_[name] = {std::make_shared<const Handler>(std::move(handler)), access};
+}
+
+std::vector<std::string> Server::operatorOnlyMethods() const {
+  std::vector<std::string> out;
+  {
+    std::lock_guard lock(impl_->methods_mutex_);
+    for (const auto& [name, m] : impl_->methods_)
+      if (m.access != Access::kRead) out.push_back(name);
+  }
+  std::sort(out.begin(), out.end());
+  return out;
 }
 
 void Server::setLockCheck(LockCheck check) { impl_->lock_check_ = std::move(check); }
 
-void Server::onDisconnect(std::function<void(std::uint64_t)> f) {
-  impl_->on_disconnect_ = std::move(f);
-}
+void Server::onDisconnect(std::function<void(std::uint64_t)> f) { impl_->on_disconnect_ = std::move(f); }
 
 Status Server::listen() { return impl_->listen(); }
 void Server::start() { impl_->start(); }
@@ -936,7 +939,10 @@ std::uint64_t Server::publish(const std::string& type, nlohmann::json fields) {
 std::uint64_t Server::eventsDropped() const { return impl_->events_dropped_; }
 std::uint64_t Server::slowClientsClosed() const { return impl_->slow_closed_; }
 std::uint64_t Server::connectionsRefused() const { return impl_->refused_; }
+std::uint64_t Server::loginsFailed() const { return impl_->logins_failed_; }
 std::size_t Server::connections() const { return impl_->connection_count_; }
 const std::string& Server::socketPath() const { return impl_->options_.socket_path; }
+std::string Server::tcpAddress() const { return impl_->tcp_address_; }
+std::string Server::httpAddress() const { return impl_->http_address_; }
 
 }  // namespace polarig::protocol

@@ -44,10 +44,29 @@ struct StorageConfig {
   std::string group_name;                // as given in the config
 };
 
+// A TCP or HTTP listener's address ("127.0.0.1:7610", "[::1]:7611", "7611"
+// for loopback, ":7611" for every interface).
+struct ListenAddress {
+  std::string host;   // an IP literal; "0.0.0.0" when the config gave no host
+  int port = 0;       // 0: any free port (tests)
+  std::string field;  // "server.tcp", for errors
+};
+// "HOST:PORT", "[V6]:PORT", "PORT" (loopback) or ":PORT" (every interface);
+// host an IP literal or "localhost". ConfigError naming `field` otherwise.
+ListenAddress parseListenAddress(const std::string& text, const std::string& source, const std::string& field);
+
 struct ServerConfig {
   std::string socket;               // empty: resolve by PROTOCOL.md's order
-  std::string tcp;                  // empty: off
+  std::optional<ListenAddress> tcp;   // off unless set
+  std::optional<ListenAddress> http;  // off unless set
+  std::filesystem::path console_dir;  // empty: the built-in default (docs/config.md)
+  double login_timeout_s = 10;
+  std::size_t max_connections = 128;  // per listener
   std::size_t event_buffer = 1024;
+};
+
+struct AuthConfig {
+  std::filesystem::path tokens_file;  // empty: none (TCP and HTTP then refused at start)
 };
 
 // reconstruction.slurm: how the slurm runner submits (docs/config.md).
@@ -69,6 +88,7 @@ struct RigConfig {
   std::vector<drivers::DeviceConfig> devices;
   StorageConfig storage;
   ServerConfig server;
+  AuthConfig auth;
   sequencer::SequencerOptions sequencer;
   std::map<std::string, CaptureProtocol> protocols;
   std::string default_protocol = "polarized-gradient-15";

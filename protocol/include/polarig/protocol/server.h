@@ -1,8 +1,14 @@
-// JSON-RPC 2.0 over a Unix stream socket, one message per line (PROTOCOL.md).
+// JSON-RPC 2.0 (PROTOCOL.md) over every transport of version 1.1: the Unix
+// socket and TCP (one message per line), and HTTP/1.1 with a WebSocket at
+// /rpc (one message per text frame), the console's static files at / and
+// read-only take files at /files. One method table, one lock check, one event
+// fan-out and one set of per-connection bounds serve them all; roles and
+// tokens (auth.login, -32005) are checked here, before any handler runs.
 // The server owns framing, batches, error shapes, the per-connection bounded
 // event buffers and the lock check; methods are registered by the daemon.
 // Thread-safety: thread-safe (publish() and Reply may be used from any thread;
 // handlers run on the server's I/O thread and must not block).
+// docs/protocol.md "Transport" lists every limit and timeout below.
 //
 // Behaviour choices the protocol page leaves open (see docs in server.cpp too):
 // - Framing: a line may carry up to max_line_bytes bytes before its '\n' (a
@@ -29,16 +35,20 @@
 //   too_many_connections, id null) and are closed (connectionsRefused()).
 #pragma once
 
+#include <chrono>
 #include <cstddef>
 #include <cstdint>
+#include <filesystem>
 #include <functional>
 #include <memory>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
 #include "polarig/common/result.h"
+#include "polarig/protocol/tokens.h"
 
 namespace polarig::protocol {
 
@@ -63,6 +73,20 @@ struct Call {
   const std::string& method;
   const nlohmann::json& params;  // always an object (absent params become {})
   std::shared_ptr<Reply> reply;
+  Role role = Role::kOperator;   // the caller's (never kNone: checked before)
+};
+
+// Who may call a method. kRead: everyone logged in, viewers included, never
+// lock-checked. kChange: operators only, subject to the lock. kControl:
+// operators only, not lock-checked (lock.acquire/release answer the lock
+// themselves; devices.probe touches hardware).
+enum class Access { kRead, kChange, kControl };
+
+// host:port of a TCP or HTTP listener; port 0 picks a free one.
+struct ListenAddress {
+  std::string host;  // an IP literal; "0.0.0.0" or "::" for every interface
+  int port = 0;
+  std::string field;  // the config field it came from, for errors ("server.tcp")
 };
 
 using Handler = std::function<void(Call&)>;
@@ -77,6 +101,28 @@ struct ServerOptions {
   std::size_t event_buffer = 1024;        // per connection; oldest dropped beyond
   std::size_t max_connections = 128;
   std::size_t max_pending_bytes = 16 << 20;  // unwritten responses; beyond: close
+
+  // Network listeners (PROTOCOL.md 1.1 "Transport"); absent: off.
+  std::optional<ListenAddress> tcp;   // line-delimited, as the Unix socket
+  std::optional<ListenAddress> http;  // HTTP/1.1: /, /rpc (WebSocket), /files
+  // Needed for any login; a TCP/HTTP listener without tokens accepts nobody.
+  std::shared_ptr<const Tokens> tokens;
+  std::filesystem::path console_dir;  // served at /; missing: a page says so
+  std::filesystem::path files_root;   // served read-only at /files; empty: 404
+  // A TCP/WebSocket connection that has not logged in after this is closed.
+  std::chrono::milliseconds login_timeout{10'000};
+  // A failed login is answered after base * 2^(n-1), at most max, n the
+  // failures on that connection or from that peer address in the last
+  // login_failure_window, whichever is larger; reading pauses meanwhile.
+  std::chrono::milliseconds login_delay_base{250};
+  std::chrono::milliseconds login_delay_max{4'000};
+  std::chrono::seconds login_failure_window{60};
+  int max_login_failures = 10;  // per connection; then it is closed
+  std::size_t max_header_bytes = 8 * 1024;  // HTTP request line + headers; beyond: 431
+  std::chrono::seconds http_idle_timeout{30};  // between HTTP requests; then closed
+  std::size_t file_workers = 2;     // threads for /files and / (stat, read, previews)
+  std::size_t max_file_jobs = 32;   // waiting or running; beyond: 503
+  int max_preview_size = 2048;      // ?size=N for previews: 16..this
 };
 
 class Server {
@@ -86,9 +132,15 @@ class Server {
   Server(const Server&) = delete;
   Server& operator=(const Server&) = delete;
 
-  // `mutating`: subject to the lock (see PROTOCOL.md "lock"). May be called
-  // at any time; re-registering a name replaces it. events.* are built in.
+  // `mutating`: subject to the lock (see PROTOCOL.md "lock") and refused to
+  // viewers: Access::kChange, else kRead. May be called at any time;
+  // re-registering a name replaces it. events.*, auth.login and
+  // rig.connections are built in.
   void addMethod(const std::string& name, Handler handler, bool mutating);
+  void addMethod(const std::string& name, Handler handler, Access access);
+  // Every registered method a viewer may not call (kChange and kControl),
+  // sorted; for tests and docs.
+  std::vector<std::string> operatorOnlyMethods() const;
   // Set these two before start().
   void setLockCheck(LockCheck check);
   // Called (on the I/O thread) when a connection closes, stop() included.
@@ -97,7 +149,8 @@ class Server {
   // Binds the socket (mode 0660). Refuses when a live daemon answers on it
   // (NotAllowed, reason "socket_in_use"); replaces a stale socket file;
   // refuses to remove anything that is not a socket. Creates the parent
-  // directory (0755).
+  // directory (0755). Then binds the TCP and HTTP listeners, if any (an
+  // error names the field and address: "server.http 127.0.0.1:7611: ...").
   Status listen();
   void start();  // runs the I/O thread
   // Closes all connections, joins, unlinks the socket file. Idempotent. Not
@@ -112,8 +165,12 @@ class Server {
   std::uint64_t eventsDropped() const;      // over all connections, ever
   std::uint64_t slowClientsClosed() const;  // closed for max_pending_bytes
   std::uint64_t connectionsRefused() const; // beyond max_connections
-  std::size_t connections() const;
+  std::size_t connections() const;           // JSON-RPC connections, every transport
+  std::uint64_t loginsFailed() const;
   const std::string& socketPath() const;
+  // The bound "host:port" after listen() (port 0 resolved); empty when off.
+  std::string tcpAddress() const;
+  std::string httpAddress() const;
 
  private:
   struct Impl;
