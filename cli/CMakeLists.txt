@@ -1,12 +1,12 @@
 # Owned by the cli module.
-#   polarig_client  the blocking JSON-RPC client for polarigd's Unix socket
+#   polarig_client  the blocking JSON-RPC client for polarigd (Unix socket, TCP, WebSocket)
 #   polarig_cli     the `polarig` command as a library (parsing, formatting,
 #                   commands), linked by the executable and by the tests
 #   polarig         the executable, in ${CMAKE_BINARY_DIR}/bin
 
 add_library(polarig_client STATIC src/client.cpp)
 target_include_directories(polarig_client PUBLIC include)
-target_link_libraries(polarig_client PUBLIC nlohmann_json::nlohmann_json PRIVATE polarig_warnings)
+target_link_libraries(polarig_client PUBLIC nlohmann_json::nlohmann_json PRIVATE polarig_asio polarig_warnings)
 
 add_library(polarig_cli STATIC src/app.cpp src/batch.cpp src/format.cpp src/watch.cpp)
 target_include_directories(polarig_cli PUBLIC include PRIVATE src)

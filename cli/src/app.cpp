@@ -5,6 +5,8 @@
 #include <CLI/CLI.hpp>
 #include <algorithm>
 #include <cctype>
+#include <cerrno>
+#include <cstring>
 #include <csignal>
 #include <fstream>
 #include <functional>
@@ -89,20 +91,77 @@ Context::Context(GlobalOptions options, std::ostream& out, std::ostream& err,
     : options_(std::move(options)),
       out_(out),
       err_(err),
-      path_(resolveSocketPath(options_.socket)) {
+      path_(options_.connect.empty() ? resolveSocketPath(options_.socket) : options_.connect) {
   client_.setInterruptFlag(interrupt);
 }
+
+namespace {
+
+// The token in a --token-file: its first line's last word, so the file may
+// be a single token or a line copied from the daemon's tokens file.
+std::optional<std::string> readToken(const std::string& file, std::string& error) {
+  std::ifstream in(file);
+  if (!in) {
+    error = "cannot read the token file " + file + ": " + std::strerror(errno);
+    return std::nullopt;
+  }
+  std::string line;
+  while (std::getline(in, line)) {
+    while (!line.empty() && std::isspace(static_cast<unsigned char>(line.back()))) line.pop_back();
+    const auto first = line.find_first_not_of(" \t");
+    if (first == std::string::npos || line[first] == '#') continue;
+    const auto last_space = line.find_last_of(" \t");
+    return last_space == std::string::npos ? line : line.substr(last_space + 1);
+  }
+  error = "the token file " + file + " holds no token";
+  return std::nullopt;
+}
+
+}  // namespace
 
 Millis Context::callTimeout() const { return secondsToMillis(options_.timeout_s); }
 
 int Context::connect() {
   if (client_.connected()) return kExitOk;
-  CallResult r = client_.connect(path_, callTimeout());
+  std::string error;
+  const auto endpoint = parseEndpoint(path_, error);
+  if (!endpoint) {
+    err_ << "polarig: --connect " << error << "\n";
+    return kExitUsage;
+  }
+  std::optional<std::string> token;
+  if (endpoint->network()) {
+    if (options_.token_file.empty()) {
+      err_ << "polarig: " << path_ << " needs a token: --token-file FILE (or POLARIG_TOKEN_FILE)\n";
+      return kExitUsage;
+    }
+    token = readToken(options_.token_file, error);
+    if (!token) {
+      err_ << "polarig: " << error << "\n";
+      return kExitUsage;
+    }
+  }
+  CallResult r = client_.connect(*endpoint, callTimeout());
+  if (r.ok() && token) {
+    r = client_.login(*token, callTimeout());
+    if (!r.ok()) {
+      client_.close();
+      if (r.status == ClientStatus::kRpcError) {
+        err_ << formatRpcError(r.error) << "\npolarig: the token in " << options_.token_file
+             << " was not accepted by " << path_ << "\n";
+        return kExitRpcError;
+      }
+      return report(r, "auth.login");
+    }
+  }
   if (r.ok()) return kExitOk;
   if (r.status == ClientStatus::kInterrupted) return kExitInterrupted;
-  err_ << "polarig: cannot connect to polarigd at " << path_ << ": " << r.detail
-       << "\npolarig: is the daemon running? Start it with `polarigd` (or `polarigd --socket "
-       << path_ << "`), or point polarig at it with --socket PATH or POLARIG_SOCKET.\n";
+  err_ << "polarig: cannot connect to polarigd at " << path_ << ": " << r.detail;
+  if (endpoint->network())
+    err_ << "\npolarig: is polarigd listening there (server.tcp / server.http in its rig config, or --http)?\n";
+  else
+    err_ << "\npolarig: is the daemon running? Start it with `polarigd` (or `polarigd --socket " << path_
+         << "`), or point polarig at it with --socket PATH, POLARIG_SOCKET or --connect.\n";
   return kExitNoDaemon;
 }
 
@@ -180,6 +239,12 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   app.add_option("--socket", opts.socket,
                  "daemon socket (default: $POLARIG_SOCKET, $XDG_RUNTIME_DIR/polarig/polarigd.sock, "
                  "/run/polarig/polarigd.sock)");
+  app.add_option("--connect", opts.connect,
+                 "the daemon over the network: tcp://HOST:PORT (server.tcp) or ws://HOST:PORT (server.http); "
+                 "beats --socket")
+      ->envname("POLARIG_CONNECT");
+  app.add_option("--token-file", opts.token_file, "file holding the token for --connect (auth.login)")
+      ->envname("POLARIG_TOKEN_FILE");
   app.add_flag("--json", opts.json, "print the raw result JSON, one line");
   app.add_option("--timeout", opts.timeout_s,
                  "seconds to wait for the daemon per call (default 10)")

@@ -24,6 +24,8 @@ inline constexpr int kExitInterrupted = 130;  // Ctrl-C while waiting (128 + SIG
 // Options that apply to every subcommand.
 struct GlobalOptions {
   std::string socket;       // --socket; empty: resolveSocketPath's order
+  std::string connect;      // --connect / $POLARIG_CONNECT: tcp://H:P, ws://H:P or a socket path; beats --socket
+  std::string token_file;   // --token-file / $POLARIG_TOKEN_FILE: the token for tcp:// and ws://
   bool json = false;        // --json: raw result JSON, one line
   double timeout_s = 10.0;  // --timeout: connect and per-call deadline
   std::string lock_key;     // --lock-key / $POLARIG_LOCK_KEY

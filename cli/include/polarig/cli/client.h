@@ -1,5 +1,6 @@
-// A blocking JSON-RPC 2.0 client for polarigd's Unix socket (PROTOCOL.md):
-// one JSON message per line, requests matched to responses by id, event
+// A blocking JSON-RPC 2.0 client for polarigd (PROTOCOL.md) over the Unix
+// socket, TCP (both one JSON message per line) or a WebSocket (ws://, one
+// message per text frame; Boost.Beast): requests matched to responses by id, event
 // notifications that arrive in between set aside for nextEvent(). Every wait
 // has a deadline, so a wedged or vanished daemon turns into a Timeout or
 // Closed status instead of a hung operator console.
@@ -11,7 +12,9 @@
 #include <csignal>
 #include <cstdint>
 #include <deque>
+#include <memory>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <string>
 
 namespace polarig::cli {
@@ -64,6 +67,20 @@ struct EventResult {
   bool ok() const { return status == ClientStatus::kOk; }
 };
 
+// Where the daemon is: a Unix socket path, tcp://HOST:PORT or
+// ws://HOST:PORT[/PATH] (PATH default /rpc).
+struct Endpoint {
+  enum class Kind { kUnix, kTcp, kWebSocket };
+  Kind kind = Kind::kUnix;
+  std::string path;  // kUnix: the socket; kWebSocket: the HTTP target
+  std::string host;
+  int port = 0;
+  bool network() const { return kind != Kind::kUnix; }
+  std::string describe() const;  // as the user wrote it, for messages
+};
+// nullopt and `error` set when `url` is neither a path nor one of the forms above.
+std::optional<Endpoint> parseEndpoint(const std::string& url, std::string& error);
+
 class Client {
  public:
   // Lines longer than this are refused as a protocol error; far above
@@ -71,7 +88,7 @@ class Client {
   // so a confused peer cannot make us buffer without end.
   static constexpr std::size_t kMaxLineBytes = 64u << 20;
 
-  Client() = default;
+  Client();  // out of line: WebSocket is complete only in client.cpp
   ~Client();
   Client(Client&& other) noexcept;
   Client& operator=(Client&& other) noexcept;
@@ -81,7 +98,11 @@ class Client {
   // Connects to the Unix socket at `path` within `timeout`. On failure the
   // CallResult says why (kConnectFailed or kTimeout) in detail.
   CallResult connect(const std::string& path, Millis timeout);
-  bool connected() const { return fd_ >= 0; }
+  // Any endpoint; a network one still needs auth.login (login()).
+  CallResult connect(const Endpoint& endpoint, Millis timeout);
+  // auth.login {token}: kOk with result {role}, or the daemon's -32005.
+  CallResult login(const std::string& token, Millis timeout);
+  bool connected() const { return fd_ >= 0 || ws_ != nullptr; }
   void close();
   const std::string& socketPath() const { return path_; }
 
@@ -117,7 +138,12 @@ class Client {
   bool classify(nlohmann::json&& msg, nlohmann::json& response);
   CallResult failure(ClientStatus s, std::string detail) const;
 
+  struct WebSocket;  // client.cpp: Beast, kept out of this header
+  CallResult connectTcp(const Endpoint& e, Millis timeout);
+  CallResult connectWebSocket(const Endpoint& e, Millis timeout);
+
   int fd_ = -1;
+  std::unique_ptr<WebSocket> ws_;
   std::string path_;
   std::string buffer_;  // bytes received, not yet split into lines
   std::deque<nlohmann::json> events_;
