@@ -62,6 +62,9 @@ void registerMethods(protocol::Server& server, CaptureService& svc) {
           info["listeners"] = {{"unix", server.socketPath()},
                                {"tcp", server.tcpAddress().empty() ? json(nullptr) : json(server.tcpAddress())},
                                {"http", server.httpAddress().empty() ? json(nullptr) : json(server.httpAddress())}};
+          json methods = json::object();
+          for (const auto& [name, access] : server.methodTable()) methods[name] = protocol::toString(access);
+          info["methods"] = std::move(methods);
         }
         answer(c, std::move(r));
       },

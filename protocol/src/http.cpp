@@ -32,7 +32,7 @@ constexpr std::uint64_t kMaxBodyBytes = 16 * 1024;  // GET and HEAD only: nothin
 constexpr std::size_t kWsReadChunk = 64 * 1024;
 // A frame announcing more than this is cut at once (1009) without a JSON answer.
 constexpr std::size_t kWsHardLimitFactor = 4;
-constexpr auto kWsIdleTimeout = std::chrono::seconds(60);  // with pings at half of it
+constexpr auto kWsIdleTimeout = std::chrono::seconds(30);  // then a ping; another 30 s of silence closes
 constexpr int kDefaultPreviewSize = 256;
 constexpr char kServerName[] = "polarigd";
 

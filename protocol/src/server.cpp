@@ -913,6 +913,26 @@ void Server::addMethod(const std::string& name, Handler handler, Access access) 
   impl_->methods_[name] = {std::make_shared<const Handler>(std::move(handler)), access};
 }
 
+const char* toString(Access a) {
+  switch (a) {
+    case Access::kRead: return "read";
+    case Access::kChange: return "change";
+    case Access::kControl: return "control";
+  }
+  return "control";
+}
+
+std::map<std::string, Access> Server::methodTable() const {
+  std::map<std::string, Access> out;
+  {
+    std::lock_guard lock(impl_->methods_mutex_);
+    for (const auto& [name, m] : impl_->methods_) out[name] = m.access;
+  }
+  for (auto builtin : {detail::kSubscribe, detail::kUnsubscribe, detail::kLogin, detail::kConnections})
+    out[std::string(builtin)] = Access::kRead;
+  return out;
+}
+
 std::vector<std::string> Server::operatorOnlyMethods() const {
   std::vector<std::string> out;
   {

@@ -40,6 +40,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <functional>
+#include <map>
 #include <memory>
 #include <optional>
 #include <string>
@@ -81,6 +82,7 @@ struct Call {
 // operators only, not lock-checked (lock.acquire/release answer the lock
 // themselves; devices.probe touches hardware).
 enum class Access { kRead, kChange, kControl };
+const char* toString(Access a);  // "read", "change", "control"
 
 // host:port of a TCP or HTTP listener; port 0 picks a free one.
 struct ListenAddress {
@@ -141,6 +143,9 @@ class Server {
   // Every registered method a viewer may not call (kChange and kControl),
   // sorted; for tests and docs.
   std::vector<std::string> operatorOnlyMethods() const;
+  // Every method, built-ins included, with who may call it (rig.info's
+  // "methods": a console greys out what its role may not do).
+  std::map<std::string, Access> methodTable() const;
   // Set these two before start().
   void setLockCheck(LockCheck check);
   // Called (on the I/O thread) when a connection closes, stop() included.
