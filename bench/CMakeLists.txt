@@ -16,8 +16,8 @@ set_target_properties(recon_filter_study PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${C
 
 # polarigd under 64 clients on its socket (runs the polarigd built beside it).
 add_executable(load_bench load_bench.cpp)
-target_link_libraries(load_bench PRIVATE polarig_config polarig_sim CLI11::CLI11 nlohmann_json::nlohmann_json
-  polarig_warnings)
+target_link_libraries(load_bench PRIVATE polarig_config polarig_sim polarig_client CLI11::CLI11
+  nlohmann_json::nlohmann_json polarig_warnings)
 set_target_properties(load_bench PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 add_dependencies(load_bench polarigd)
 

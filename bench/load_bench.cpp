@@ -6,17 +6,24 @@
 //     request as soon as its answer arrives: 32 requests always waiting),
 //   - 16 connections subscribed to every event and reading them,
 //   - 16 connections subscribed to every event and never reading.
+// With --ws-viewers N a phase in between attaches N WebSocket viewers
+// (polarigd --http on 127.0.0.1, viewer tokens), each subscribed to every
+// event and, like the console, fetching a 256-pixel JPEG preview of every
+// frame of each shot.completed over HTTP /files.
 // Reports, per phase, the take's actual/planned time (from take.json timing),
 // the largest shot slip (a shot's trigger offset from take start minus the
 // plan's, from take.json), rig.status latency under load, and the daemon's
 // RSS before and after.
 //
-//   build/release/bin/load_bench [--takes N] [--daemon PATH] [--dir DIR]
+//   build/release/bin/load_bench [--takes N] [--ws-viewers N] [--daemon PATH] [--dir DIR]
 //
-// Loopback only: everything goes over one Unix socket in a temporary directory.
+// Loopback only: a Unix socket (and with --ws-viewers a 127.0.0.1 HTTP port)
+// in a temporary directory.
 #include <fcntl.h>
 #include <poll.h>
 #include <signal.h>
+#include <arpa/inet.h>
+#include <netinet/in.h>
 #include <sys/socket.h>
 #include <sys/un.h>
 #include <sys/wait.h>
@@ -29,6 +36,8 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <memory>
+#include <mutex>
 #include <optional>
 #include <string>
 #include <thread>
@@ -38,6 +47,7 @@
 #include <nlohmann/json.hpp>
 
 #include "bench_util.h"
+#include "polarig/cli/client.h"
 
 namespace fs = std::filesystem;
 using nlohmann::json;
@@ -245,6 +255,112 @@ class Load {
   std::atomic<std::uint64_t> dropped_notices_{0};
 };
 
+// GET on a fresh 127.0.0.1 connection; the status code (0: no answer).
+int httpGetStatus(int port, const std::string& target, std::size_t& body_bytes) {
+  const int fd = ::socket(AF_INET, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  sockaddr_in a{};
+  a.sin_family = AF_INET;
+  a.sin_port = htons(static_cast<uint16_t>(port));
+  a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&a), sizeof a) != 0) {
+    ::close(fd);
+    return 0;
+  }
+  sendAll(fd, "GET " + target + " HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n");
+  std::string in;
+  char buf[65536];
+  const auto deadline = Clock::now() + std::chrono::seconds(10);
+  while (Clock::now() < deadline) {
+    pollfd p{fd, POLLIN, 0};
+    if (::poll(&p, 1, 100) <= 0) continue;
+    const ssize_t n = ::recv(fd, buf, sizeof buf, 0);
+    if (n <= 0) break;
+    in.append(buf, static_cast<std::size_t>(n));
+  }
+  ::close(fd);
+  const auto head_end = in.find("\r\n\r\n");
+  body_bytes = head_end == std::string::npos ? 0 : in.size() - head_end - 4;
+  return in.size() > 12 ? std::atoi(in.substr(9, 3).c_str()) : 0;
+}
+
+// N WebSocket viewers, one thread each (as N browsers would be): logged in
+// as viewer, subscribed to every event, fetching a preview of every frame
+// that shot.completed names.
+class Viewers {
+ public:
+  Viewers(int n, int http_port, std::string token, fs::path storage_root)
+      : port_(http_port), token_(std::move(token)), root_(std::move(storage_root)) {
+    for (int i = 0; i < n; ++i) {
+      auto c = std::make_unique<polarig::cli::Client>();
+      polarig::cli::Endpoint e;
+      e.kind = polarig::cli::Endpoint::Kind::kWebSocket;
+      e.host = "127.0.0.1";
+      e.port = http_port;
+      e.path = "/rpc";
+      using Ms = std::chrono::milliseconds;
+      ok_ = ok_ && c->connect(e, Ms(5000)).ok() && c->login(token_, Ms(5000)).ok() &&
+            c->call("events.subscribe", json::object(), Ms(5000)).ok();
+      clients_.push_back(std::move(c));
+    }
+  }
+  ~Viewers() { stop(); }
+  bool ok() const { return ok_; }
+  void start() {
+    for (auto& c : clients_) threads_.emplace_back([this, client = c.get()] { run(*client); });
+  }
+  void stop() {
+    stop_ = true;
+    for (auto& t : threads_) t.join();
+    threads_.clear();
+  }
+  std::uint64_t events() const { return events_; }
+  std::uint64_t previews() const { return previews_; }
+  std::uint64_t previewErrors() const { return preview_errors_; }
+  std::vector<double> previewMs() {
+    std::lock_guard lock(mutex_);
+    return preview_ms_;
+  }
+
+ private:
+  void run(polarig::cli::Client& c) {
+    while (!stop_) {
+      auto e = c.nextEvent(std::chrono::milliseconds(100));
+      if (e.status == polarig::cli::ClientStatus::kTimeout) continue;
+      if (!e.ok()) {
+        ++preview_errors_;
+        return;
+      }
+      ++events_;
+      if (e.params.value("type", "") != "shot.completed") continue;
+      for (const json& f : e.params.value("frames", json::array())) {
+        const fs::path rel = fs::path(f.value("file", "")).lexically_relative(root_);
+        const auto t = Clock::now();
+        std::size_t bytes = 0;
+        const int status = httpGetStatus(port_, "/files/" + rel.string() + "?preview=jpeg&size=256&token=" + token_, bytes);
+        const double ms = std::chrono::duration<double, std::milli>(Clock::now() - t).count();
+        if (status != 200 || bytes == 0) {
+          ++preview_errors_;
+          continue;
+        }
+        ++previews_;
+        std::lock_guard lock(mutex_);
+        if (preview_ms_.size() < 1'000'000) preview_ms_.push_back(ms);
+      }
+    }
+  }
+
+  int port_;
+  std::string token_;
+  fs::path root_;
+  bool ok_ = true;
+  std::vector<std::unique_ptr<polarig::cli::Client>> clients_;
+  std::vector<std::thread> threads_;
+  std::atomic<bool> stop_{false};
+  std::atomic<std::uint64_t> events_{0}, previews_{0}, preview_errors_{0};
+  std::mutex mutex_;
+  std::vector<double> preview_ms_;
+};
+
 // One take's figures from its take.json.
 struct TakeFigures {
   std::string status;
@@ -324,7 +440,12 @@ int main(int argc, char** argv) {
   int takes = 10;
   std::string daemon = (fs::canonical("/proc/self/exe").parent_path() / "polarigd").string();
   std::string dir = (fs::temp_directory_path() / ("polarig-loadbench-" + std::to_string(getpid()))).string();
-  app.add_option("--takes", takes, "takes per phase (no clients, then 64 clients)");
+  int ws_viewers = 0;
+  app.add_option("--takes", takes, "takes per phase (no clients, [WebSocket viewers,] then 64 clients)");
+  app.add_option("--ws-viewers", ws_viewers,
+                 "a phase with N WebSocket viewers (polarigd --http), each reading every event and "
+                 "fetching every frame's preview")
+      ->check(CLI::Range(0, 256));
   app.add_option("--daemon", daemon, "the polarigd to measure");
   app.add_option("--dir", dir, "socket and storage (same disk as a real session)");
   CLI11_PARSE(app, argc, argv);
@@ -340,13 +461,23 @@ int main(int argc, char** argv) {
   fs::create_directories(dir);
   const fs::path socket = fs::path(dir) / "polarigd.sock";
   const fs::path log = fs::path(dir) / "polarigd.log";
+  const fs::path tokens = fs::path(dir) / "tokens";
+  const std::string viewer_token = "loadbench-viewer-" + std::to_string(getpid()) + "-0123456789";
+  if (ws_viewers > 0) {
+    std::ofstream(tokens) << "viewer " << viewer_token << "\n";
+    fs::permissions(tokens, fs::perms::owner_read | fs::perms::owner_write, fs::perm_options::replace);
+  }
   const pid_t pid = ::fork();
   if (pid == 0) {
     const int fd = ::open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
     if (fd >= 0) ::dup2(fd, 2), ::dup2(fd, 1);
     const std::string storage = (fs::path(dir) / "data").string();
-    ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
-            "--log-level", "warn", static_cast<char*>(nullptr));
+    if (ws_viewers > 0)
+      ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
+              "--log-level", "warn", "--http", "127.0.0.1:0", "--tokens", tokens.c_str(), static_cast<char*>(nullptr));
+    else
+      ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
+              "--log-level", "warn", static_cast<char*>(nullptr));
     _exit(127);
   }
   int fd = -1;
@@ -374,9 +505,36 @@ int main(int argc, char** argv) {
     }
     const long rss_before = rssKiB(pid);
 
-    Phase quiet, loaded;
+    Phase quiet, loaded, viewed;
     if (!runTakes(ctl, takes, "quiet", quiet)) return;
     const long rss_quiet = rssKiB(pid);
+
+    std::uint64_t viewer_events = 0, viewer_previews = 0, viewer_errors = 0;
+    std::vector<double> preview_ms;
+    if (ws_viewers > 0) {
+      auto info = ctl.call("rig.info", json::object(), 5);
+      if (!info) return;
+      const std::string http = (*info)["listeners"].value("http", std::string());
+      if (http.empty()) {
+        std::fprintf(stderr, "polarigd has no HTTP listener (rig.info.listeners)\n");
+        return;
+      }
+      Viewers viewers(ws_viewers, std::stoi(http.substr(http.rfind(':') + 1)), viewer_token,
+                      (*info).value("storage_root", std::string()));
+      if (!viewers.ok()) {
+        std::fprintf(stderr, "could not connect the %d WebSocket viewers\n", ws_viewers);
+        return;
+      }
+      viewers.start();
+      const bool viewed_ok = runTakes(ctl, takes, "viewed", viewed);
+      std::this_thread::sleep_for(std::chrono::milliseconds(500));  // the last previews
+      viewers.stop();
+      if (!viewed_ok) return;
+      viewer_events = viewers.events();
+      viewer_previews = viewers.previews();
+      viewer_errors = viewers.previewErrors();
+      preview_ms = viewers.previewMs();
+    }
 
     Load load(socket, 32, 16, 16);
     if (!load.ok()) {
@@ -403,8 +561,20 @@ int main(int argc, char** argv) {
     std::printf("takes per phase: %d; load: 32 connections polling rig.status back to back, "
                 "16 subscribed and reading, 16 subscribed and never reading\n", takes);
     printPhase("no load", quiet);
-    printPhase("64 clients", loaded);
     const double q = polarig::bench::median(quiet.ratios), l = polarig::bench::median(loaded.ratios);
+    if (ws_viewers > 0) {
+      char name[32];
+      std::snprintf(name, sizeof name, "%d viewers", ws_viewers);
+      printPhase(name, viewed);
+      const double v = polarig::bench::median(viewed.ratios);
+      std::printf("%s median actual/planned minus no load: %+.4f (issue 12: within 0.02)\n", name, v - q);
+      std::printf("%s: %llu events read, %llu previews fetched (%llu errors), preview p50 %.1f ms, p99 %.1f ms, "
+                  "max %.1f ms\n",
+                  name, static_cast<unsigned long long>(viewer_events), static_cast<unsigned long long>(viewer_previews),
+                  static_cast<unsigned long long>(viewer_errors), polarig::bench::percentile(preview_ms, 50),
+                  polarig::bench::percentile(preview_ms, 99), polarig::bench::percentile(preview_ms, 100));
+    }
+    printPhase("64 clients", loaded);
     std::printf("median ratio loaded / quiet: %.4f\n", q > 0 ? l / q : 0.0);
     std::printf("rig.status idle (1 client, 2000 calls): p50 %.3f ms, p99 %.3f ms, max %.3f ms\n",
                 polarig::bench::percentile(idle_us, 50) / 1e3, polarig::bench::percentile(idle_us, 99) / 1e3,

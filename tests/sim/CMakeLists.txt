@@ -30,3 +30,14 @@ target_compile_definitions(sim_storage_faults_test PRIVATE POLARIGD_BINARY="$<TA
 add_dependencies(sim_storage_faults_test polarigd storage_fault_shim)
 gtest_discover_tests(sim_storage_faults_test DISCOVERY_TIMEOUT 60
   PROPERTIES LABELS "sim" TIMEOUT 300 RUN_SERIAL TRUE)
+
+# The network listeners (TCP, HTTP/WebSocket) with tokens and roles, and the
+# polarig CLI over them.
+add_executable(sim_network_test network_test.cpp)
+target_link_libraries(sim_network_test PRIVATE polarig_client nlohmann_json::nlohmann_json
+  GTest::gtest GTest::gtest_main polarig_warnings)
+target_compile_definitions(sim_network_test PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>"
+  POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>"
+  POLARIG_SIM_RIG_CONFIG="${PROJECT_SOURCE_DIR}/config/rig.sim.json")
+add_dependencies(sim_network_test polarigd polarig)
+gtest_discover_tests(sim_network_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS sim TIMEOUT 300 RUN_SERIAL TRUE)

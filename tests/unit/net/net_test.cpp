@@ -210,6 +210,37 @@ TEST_F(NetTest, WebSocketCarriesTheSameMethodsBatchesAndEvents) {
   EXPECT_EQ((*refused)[0]["error"]["code"], -32600);
 }
 
+TEST_F(NetTest, SlowWebSocketViewerLosesOldestEventsAndIsTold) {
+  options_.event_buffer = 16;
+  startServer();
+  WsClient slow(http_, kViewerToken);
+  ASSERT_TRUE(slow.connected());
+  ASSERT_TRUE(slow.call("events.subscribe")["result"].is_object());
+  // Not read while published: the socket fills, then the bounded buffer drops.
+  const std::string payload(4096, 'v');
+  constexpr std::uint64_t kEvents = 3000;
+  for (std::uint64_t i = 1; i <= kEvents; ++i) server_->publish("shot.completed", {{"shot", i}, {"payload", payload}});
+  ASSERT_GT(server_->eventsDropped(), 0u);
+  std::uint64_t received = 0, told = 0, last_seq = 0, notices = 0;
+  while (last_seq < kEvents) {
+    auto m = slow.read(10s);
+    ASSERT_TRUE(m.has_value()) << "after seq " << last_seq;
+    const json& p = (*m)["params"];
+    if (p["type"] == "events.dropped") {
+      ++notices;
+      told += p["count"].get<std::uint64_t>();
+      continue;
+    }
+    const auto seq = p["seq"].get<std::uint64_t>();
+    EXPECT_GT(seq, last_seq);
+    last_seq = seq;
+    ++received;
+  }
+  EXPECT_GE(notices, 1u);
+  EXPECT_EQ(told, server_->eventsDropped());
+  EXPECT_EQ(received + told, kEvents);
+}
+
 TEST_F(NetTest, WrongBearerOnUpgradeIs401) {
   startServer();
   auto r = rawHttp(http_,
@@ -289,13 +320,16 @@ TEST_F(NetTest, OversizedWebSocketMessagesAreRefused) {
   EXPECT_EQ(reason(*answer), "message_too_large");
   EXPECT_FALSE(ws.read().has_value());
   EXPECT_EQ(ws.closeCode(), 1009);
-  // A frame announcing far more is cut at once, without reading it.
+  // A frame announcing far more is cut at once, without reading it: a close
+  // frame 1009, or (the daemon closed while our bytes were still arriving)
+  // a reset that may overtake it.
   WsClient big(http_, kOperatorToken);
   ASSERT_TRUE(big.connected());
   big.sendText(std::string(1 << 20, ' '));
   auto cut = big.read();
   EXPECT_FALSE(cut.has_value()) << cut->dump();
-  EXPECT_EQ(big.closeCode(), 1009);
+  EXPECT_TRUE(big.closed()) << "closed, not timed out";
+  EXPECT_TRUE(big.closeCode() == 1009 || big.closeCode() == 0) << big.closeCode();
   // Others are unaffected.
   WsClient fine(http_, kOperatorToken);
   EXPECT_EQ(fine.call("echo", {{"ok", 1}})["result"]["ok"], 1);
