@@ -3,6 +3,7 @@
 #include "hardware.h"
 #include "polarig/common/clock.h"
 #include "polarig/config/rig_config.h"
+#include "polarig/protocol/tokens.h"
 #include "polarig/sim/backends.h"
 #include "polarig/storage/frame_writer.h"
 
@@ -21,6 +22,13 @@ int checkConfigFile(const std::string& path, std::ostream& out, std::ostream& er
   }
   if (auto format = storage::parseFrameFormat(cfg.storage.frame_format); !format)
     return bad(cfg.source + ": " + format.error().message);
+  // The listeners' tokens, as polarigd would check them at start.
+  if ((cfg.server.tcp || cfg.server.http) && cfg.auth.tokens_file.empty())
+    return bad(cfg.source + ": " + (cfg.server.tcp ? "server.tcp" : "server.http") +
+               " needs auth.tokens_file: without tokens nobody could log in");
+  if (!cfg.auth.tokens_file.empty())
+    if (auto tokens = protocol::Tokens::load(cfg.auth.tokens_file); !tokens)
+      return bad("auth.tokens_file: " + tokens.error().message);
   // Factories only: a back end connects in open(), which this never calls.
   drivers::BackendRegistry registry;
   auto world = sim::registerBackends(registry, SteadyClock::instance(), cfg.leds, cfg.sim);

@@ -1,11 +1,17 @@
 #include "files.h"
 
+#include <sys/resource.h>
 #include <sys/stat.h>
+#include <sys/syscall.h>
+#include <unistd.h>
 
 #include <cstdio>
 #include <ctime>
 #include <fstream>
+#include <future>
+#include <list>
 #include <map>
+#include <mutex>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -255,6 +261,67 @@ Preview makePreview(const fs::path& file, std::string_view format, int size) {
   }
   out.bytes.assign(buf.begin(), buf.end());
   return out;
+}
+
+namespace {
+
+struct PreviewCache {
+  std::mutex mutex;
+  std::list<std::string> order;  // most recent first
+  std::map<std::string, std::pair<std::shared_future<Preview>, std::list<std::string>::iterator>> entries;
+};
+
+PreviewCache& previewCache() {
+  static PreviewCache cache;
+  return cache;
+}
+
+}  // namespace
+
+Preview cachedPreview(const fs::path& file, const std::string& etag, std::string_view format, int size) {
+  const std::string key = file.string() + "\n" + etag;  // the etag names the variant too
+  PreviewCache& c = previewCache();
+  std::promise<Preview> promise;
+  std::shared_future<Preview> future;
+  bool mine = false;
+  {
+    std::lock_guard lock(c.mutex);
+    auto it = c.entries.find(key);
+    if (it != c.entries.end()) {
+      c.order.splice(c.order.begin(), c.order, it->second.second);
+      future = it->second.first;
+    } else {
+      future = promise.get_future().share();
+      c.order.push_front(key);
+      c.entries.emplace(key, std::make_pair(future, c.order.begin()));
+      while (c.entries.size() > kPreviewCacheEntries) {
+        c.entries.erase(c.order.back());
+        c.order.pop_back();
+      }
+      mine = true;
+    }
+  }
+  if (mine) {
+    Preview p = makePreview(file, format, size);
+    if (p.bytes.empty()) {
+      // Failures are not kept: the file may be complete on the next request.
+      std::lock_guard lock(c.mutex);
+      if (auto it = c.entries.find(key); it != c.entries.end()) {
+        c.order.erase(it->second.second);
+        c.entries.erase(it);
+      }
+    }
+    promise.set_value(std::move(p));
+  }
+  return future.get();
+}
+
+void lowerThisThreadPriority() {
+  thread_local bool lowered = false;
+  if (lowered) return;
+  lowered = true;
+  // Linux: a thread's nice value is per thread (its tid as the "process").
+  ::setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), 10);
 }
 
 }  // namespace polarig::protocol::detail

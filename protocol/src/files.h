@@ -56,4 +56,15 @@ struct Preview {
 };
 Preview makePreview(const std::filesystem::path& file, std::string_view format, int size);
 
+// makePreview through a process-wide cache keyed by file and validator
+// (`etag`): N viewers of one shot cost one decode and encode, not N. A
+// request for a preview being made waits for it. At most kPreviewCacheEntries
+// previews are kept, least recently used first out. Thread-safety: thread-safe.
+inline constexpr std::size_t kPreviewCacheEntries = 256;
+Preview cachedPreview(const std::filesystem::path& file, const std::string& etag, std::string_view format, int size);
+
+// Lowers the calling thread's CPU priority to nice 10, once per thread: the
+// file workers must not take CPU from capture on a busy host.
+void lowerThisThreadPriority();
+
 }  // namespace polarig::protocol::detail

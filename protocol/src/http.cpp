@@ -151,7 +151,7 @@ FileAnswer runFileJob(const FileJob& job) {
     return a;
   }
   if (!format.empty()) {
-    Preview p = makePreview(r.file, format, size);
+    Preview p = cachedPreview(r.file, a.etag, format, size);
     if (p.bytes.empty()) return plain(http::status::unsupported_media_type, "No preview: " + p.error + ".");
     a.content_type = format == "png" ? "image/png" : "image/jpeg";
     a.size = p.bytes.size();
@@ -360,11 +360,20 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
       job.if_modified_since = std::string(it->value());
 
     if (path.starts_with("/files/") || path == "/files") {
-      if (!authorizedForFiles(req, query)) {
-        http::response<http::string_body> res{http::status::unauthorized, version};
-        res.set(http::field::www_authenticate, "Bearer realm=\"polarig\"");
-        return sendString(std::move(res), keep_alive,
-                          "A token is needed: Authorization: Bearer <token>, a token cookie or ?token=.");
+      const FilesAuth auth = authorizeFiles(req, query);
+      if (auth != FilesAuth::kOk) {
+        auto refuse = [self = shared_from_this(), version, keep_alive] {
+          http::response<http::string_body> res{http::status::unauthorized, version};
+          res.set(http::field::www_authenticate, "Bearer realm=\"polarig\"");
+          self->sendString(std::move(res), keep_alive,
+                           "A token is needed: Authorization: Bearer <token>, a token cookie or ?token=.");
+        };
+        if (auth == FilesAuth::kMissing) return refuse();
+        // A wrong token is answered as late as a wrong auth.login.
+        auto timer = std::make_shared<asio::steady_timer>(stream_.get_executor(),
+                                                          core_.loginDelay(core_.noteLoginFailure(peer_)));
+        timer->async_wait([timer, refuse](const beast::error_code&) { refuse(); });
+        return;
       }
       job.root = core_.options_.files_root;
       job.encoded = path.size() > 7 ? std::string(path.substr(7)) : std::string();
@@ -381,6 +390,7 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
     }
     ++core_.file_jobs_;
     asio::post(*core_.file_pool_, [self = shared_from_this(), job = std::move(job), version, keep_alive] {
+      lowerThisThreadPriority();
       auto answer = std::make_shared<FileAnswer>(runFileJob(job));
       asio::post(self->stream_.get_executor(), [self, answer, version, keep_alive] {
         --self->core_.file_jobs_;
@@ -389,19 +399,18 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
     });
   }
 
+  enum class FilesAuth { kOk, kMissing, kWrong };
   // Bearer header, then the `token` cookie, then ?token= (docs/protocol.md).
-  bool authorizedForFiles(const Request& req, std::string_view query) const {
-    if (!core_.options_.tokens) return false;
+  FilesAuth authorizeFiles(const Request& req, std::string_view query) const {
     std::string token(bearerToken(req));
     if (token.empty())
       if (auto it = req.find(http::field::cookie); it != req.end())
         token = cookieValue(std::string_view(it->value().data(), it->value().size()), "token").value_or("");
     if (token.empty()) token = queryParam(query, "token").value_or("");
-    if (token.empty()) return false;
-    if (core_.options_.tokens->check(token)) return true;
+    if (token.empty()) return FilesAuth::kMissing;
+    if (core_.options_.tokens && core_.options_.tokens->check(token)) return FilesAuth::kOk;
     ++core_.logins_failed_;
-    core_.noteLoginFailure(peer_);
-    return false;
+    return FilesAuth::kWrong;
   }
 
   void upgrade(Request req) {
