@@ -12,7 +12,9 @@ class CalibratedRig : public ::testing::Test {
  protected:
   void SetUp() override { dir_ = makeTempDir(); }
   void TearDown() override {
-    if (daemon_) EXPECT_EQ(daemon_->stop(), 0) << daemon_->logText();
+    if (daemon_) {
+      EXPECT_EQ(daemon_->stop(), 0) << daemon_->logText();
+    }
     fs::remove_all(dir_);
   }
 
