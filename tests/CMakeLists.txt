@@ -33,6 +33,8 @@ add_subdirectory(slurm)
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim/CMakeLists.txt)
   add_subdirectory(sim)
 endif()
+add_subdirectory(python)   # the Python client (python/), against a real polarigd
+add_subdirectory(browser)  # the console (console/) in chromium, against a real polarigd
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/conformance/CMakeLists.txt)
   add_subdirectory(conformance)
 endif()

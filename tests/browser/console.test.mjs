@@ -1,0 +1,189 @@
+// The operator console in Debian's chromium (headless, driven by
+// playwright-core) against a real polarigd on the embedded simulated rig:
+// a wrong token, an operator's session and capture (15 thumbnails, the QC
+// verdict), a queue with a hold, a viewer, and the page riding out a daemon
+// restart. Screenshots of every step go to $SCREENSHOT_DIR; the figures
+// (first paint, event-to-thumbnail) are printed and written to
+// $SCREENSHOT_DIR/metrics.json, not asserted tightly (docs/console.md).
+import { after, before, test } from 'node:test';
+import assert from 'node:assert/strict';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { chromium } from 'playwright-core';
+import { OPERATOR_TOKEN, VIEWER_TOKEN, startDaemon } from './daemon.mjs';
+
+const CHROMIUM = process.env.CHROMIUM || '/usr/bin/chromium';
+const SHOTS_DIR = process.env.SCREENSHOT_DIR || path.join(os.tmpdir(), 'polarig-console-screenshots');
+const POLARIGD = process.env.POLARIGD;
+
+let daemon;
+let browser;
+let operator; // the operator's page, kept across the steps
+const figures = {};
+
+async function snap(page, name) {
+  await page.screenshot({ path: path.join(SHOTS_DIR, `${name}.png`), fullPage: true });
+}
+
+async function login(page, token) {
+  await page.goto(`${daemon.base}/`);
+  await page.locator('#login-token').waitFor({ state: 'visible', timeout: 10000 });
+  await page.fill('#login-token', token);
+  await page.click('#login-form button[type=submit]');
+}
+
+function median(xs) {
+  const s = [...xs].sort((a, b) => a - b);
+  return s.length ? s[Math.floor(s.length / 2)] : NaN;
+}
+
+before(async () => {
+  fs.mkdirSync(SHOTS_DIR, { recursive: true });
+  daemon = await startDaemon(POLARIGD);
+  browser = await chromium.launch({ executablePath: CHROMIUM, timeout: 30000 });
+});
+
+after(async () => {
+  if (browser) await browser.close();
+  if (daemon) {
+    await daemon.stop();
+    if (process.exitCode) console.log(`polarigd log tail:\n${daemon.logText()}`);
+    daemon.cleanup();
+  }
+  fs.writeFileSync(path.join(SHOTS_DIR, 'metrics.json'), `${JSON.stringify(figures, null, 2)}\n`);
+  console.log(`screenshots and metrics.json in ${SHOTS_DIR}`);
+});
+
+test('a wrong token comes back to the login page with the reason in words', async () => {
+  const ctx = await browser.newContext({ viewport: { width: 1600, height: 1000 } });
+  const page = await ctx.newPage();
+  await login(page, 'not-a-token');
+  await page.locator('#login-reason').filter({ hasText: 'bad_token' }).waitFor({ timeout: 15000 });
+  assert.match(await page.textContent('#login-reason'), /not accepted/);
+  assert.equal(await page.isVisible('#app'), false);
+  assert.equal(await page.evaluate(() => sessionStorage.getItem('polarig.token')), null);
+  await snap(page, '01-wrong-token');
+  await ctx.close();
+});
+
+test('an operator logs in and sees the rig; first paint measured on reload', async () => {
+  const ctx = await browser.newContext({ viewport: { width: 1920, height: 1200 } });
+  operator = await ctx.newPage();
+  await login(operator, OPERATOR_TOKEN);
+  await operator.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 15000 });
+  await operator.locator('#devices tbody tr').first().waitFor({ timeout: 10000 });
+  assert.equal(await operator.locator('#devices tbody tr').count(), 5); // 2 cameras, light, polarizer, trigger
+  assert.equal(await operator.isVisible('#sim-form'), true);
+  assert.match(await operator.textContent('#role'), /OPERATOR/);
+  await snap(operator, '02-operator-logged-in');
+
+  // The console as an operator opens it again (token kept in the tab).
+  await operator.reload();
+  await operator.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 15000 });
+  const paint = await operator.evaluate(() => {
+    const fcp = performance.getEntriesByName('first-contentful-paint')[0];
+    return { firstContentfulPaintMs: fcp ? fcp.startTime : null, consoleReadyMs: window.polarigMetrics.consoleReadyMs };
+  });
+  figures.firstContentfulPaintMs = paint.firstContentfulPaintMs;
+  figures.consoleReadyMs = paint.consoleReadyMs;
+  console.log(`first contentful paint ${paint.firstContentfulPaintMs?.toFixed(0)} ms; rig state on screen ${paint.consoleReadyMs?.toFixed(0)} ms after navigation (target <= 1000 ms)`);
+  assert.ok(paint.firstContentfulPaintMs !== null, 'chromium reported no first-contentful-paint');
+});
+
+test('open a session, capture an expression: 15 thumbnails arrive, then the QC verdict', async () => {
+  const page = operator;
+  await page.fill('#session-subject', 'emily');
+  await page.fill('#session-operator', 'ana');
+  await page.click('#session-form button[type=submit]');
+  await page.locator('#session-current').filter({ hasText: 'emily' }).waitFor({ timeout: 15000 });
+  await page.locator('#session-current').filter({ hasText: 'operator ana' }).waitFor({ timeout: 10000 });
+  await snap(page, '03-session-open');
+
+  await page.fill('#capture-expression', 'smile');
+  await page.click('#capture-form button[type=submit]');
+  await page.locator('#take-title').filter({ hasText: '001-smile' }).waitFor({ timeout: 15000 });
+  const thumbs = page.locator('#strip .shot.done img.thumb');
+  await page.waitForFunction(() => document.querySelectorAll('#strip .shot.done img.thumb').length === 15, null, { timeout: 60000 });
+  assert.equal(await thumbs.count(), 15);
+  const labels = await page.locator('#strip .shot .shot-label').allTextContents();
+  assert.ok(labels.every((l) => /^(dark|full|[xyz][+-]|point:\d+) (cross|parallel)$/.test(l)), labels.join('|'));
+  const sat = await page.locator('#strip .shot .shot-sat').allTextContents();
+  assert.ok(sat.every((s) => /^saturated /.test(s)), sat.join('|'));
+  await page.locator('#take-title').filter({ hasText: 'complete' }).waitFor({ timeout: 30000 });
+  await snap(page, '04-take-strip');
+
+  await page.locator('#qc-verdict').filter({ hasText: /QC OK|RETAKE ADVISED/ }).waitFor({ timeout: 120000 });
+  await page.locator('#qc-previews img').first().waitFor({ timeout: 15000 });
+  await page.waitForFunction(() => [...document.querySelectorAll('#qc-previews img')].some((i) => i.complete && i.naturalWidth > 0), null, { timeout: 15000 });
+  await snap(page, '05-qc-verdict');
+
+  const lat = await page.evaluate(() => window.polarigMetrics.thumbnails.filter((t) => t.take_id === '001-smile').map((t) => t.eventToScreenMs));
+  assert.equal(lat.length, 15);
+  figures.thumbnailAfterShotCompletedMs = { median: median(lat), max: Math.max(...lat), all: lat.map((x) => Math.round(x)) };
+  console.log(`shot thumbnail on screen after its shot.completed: median ${median(lat).toFixed(0)} ms, max ${Math.max(...lat).toFixed(0)} ms over 15 shots (target <= 300 ms)`);
+});
+
+test('a queue with a hold shows the prompt large; continue runs the take', async () => {
+  const page = operator;
+  const prompt = 'Big smile, eyes open';
+  await page.fill('#queue-expression', 'blink');
+  await page.check('#queue-hold');
+  await page.fill('#queue-prompt', prompt);
+  await page.click('#queue-form button[type=submit]');
+  await page.locator('#queue-items').filter({ hasText: 'blink' }).waitFor({ timeout: 10000 });
+  await page.locator('#queue-start:not([disabled])').waitFor({ timeout: 10000 });
+  await page.click('#queue-start');
+  await page.locator('#hold').waitFor({ state: 'visible', timeout: 15000 });
+  assert.equal((await page.textContent('#hold-prompt')).trim(), prompt);
+  await page.locator('#rig-state').filter({ hasText: 'HOLDING' }).waitFor({ timeout: 10000 });
+  await snap(page, '06-hold-prompt');
+  await page.locator('#queue-continue:not([disabled])').waitFor({ timeout: 5000 });
+  await page.click('#queue-continue');
+  await page.locator('#hold').waitFor({ state: 'hidden', timeout: 15000 });
+  await page.locator('#take-title').filter({ hasText: '002-blink' }).filter({ hasText: 'complete' }).waitFor({ timeout: 60000 });
+  await snap(page, '07-after-continue');
+});
+
+test('a viewer sees the take and cannot start one', async () => {
+  const ctx = await browser.newContext({ viewport: { width: 1600, height: 1000 } });
+  const page = await ctx.newPage();
+  await login(page, VIEWER_TOKEN);
+  await page.locator('#role').filter({ hasText: 'VIEWER' }).waitFor({ timeout: 15000 });
+  await page.locator('#session-takes').filter({ hasText: '001-smile' }).waitFor({ timeout: 15000 });
+  await page.locator('#qc-verdict').filter({ hasText: '002-blink' }).waitFor({ timeout: 15000 });
+  assert.equal(await page.isDisabled('#capture-form button[type=submit]'), true);
+  const enabled = await page.evaluate(() => [...document.querySelectorAll('.ctl')].filter((e) => !e.disabled).map((e) => e.id || e.textContent));
+  assert.deepEqual(enabled, [], `controls a viewer could use: ${enabled}`);
+  // The take browser opens a take for a viewer too.
+  await page.locator('#browse-takes button', { hasText: '001-smile' }).click();
+  await page.waitForFunction(() => document.querySelectorAll('#browse-detail img.thumb').length === 15, null, { timeout: 15000 });
+  // And the server refuses a viewer's capture.start whatever the page does.
+  const refusal = await page.evaluate((token) => new Promise((resolve) => {
+    const ws = new WebSocket(`ws://${location.host}/rpc`);
+    ws.onopen = () => ws.send(JSON.stringify({ jsonrpc: '2.0', id: 1, method: 'auth.login', params: { token } }));
+    ws.onmessage = (m) => {
+      const msg = JSON.parse(m.data);
+      if (msg.id === 1) ws.send(JSON.stringify({ jsonrpc: '2.0', id: 2, method: 'capture.start', params: { expression: 'sneaky' } }));
+      if (msg.id === 2) { ws.close(); resolve(msg.error || msg.result); }
+    };
+    setTimeout(() => resolve('no answer in 10 s'), 10000);
+  }), VIEWER_TOKEN);
+  assert.equal(refusal.code, -32005, JSON.stringify(refusal));
+  assert.equal(refusal.data.reason, 'read_only');
+  await snap(page, '08-viewer');
+  await ctx.close();
+});
+
+test('the page says "disconnected" while polarigd restarts, then reconnects by itself', async () => {
+  const page = operator;
+  await daemon.stop();
+  await page.locator('#connection').filter({ hasText: 'DISCONNECTED' }).waitFor({ timeout: 15000 });
+  await snap(page, '09-disconnected');
+  await daemon.restart();
+  await page.locator('#connection').filter({ hasText: /^connected$/ }).waitFor({ timeout: 30000 });
+  // Re-read after the restart: the session was closed by recovery.
+  await page.locator('#session-current').filter({ hasText: 'No session open' }).waitFor({ timeout: 15000 });
+  await page.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 10000 });
+  await snap(page, '10-reconnected');
+});
