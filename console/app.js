@@ -316,11 +316,11 @@ function renderSessionHead() {
     return;
   }
   const m = state.session && state.session.session_id === s.session_id ? state.session : null;
-  box.replaceChildren(
+  box.replaceChildren(...[
     el('div', { class: 'big-text', text: s.subject }),
     el('div', { text: `session ${s.session_id}` }),
     m && m.operator ? el('div', { text: `operator ${m.operator}` }) : null,
-    m && m.notes ? el('div', { text: `notes: ${m.notes}` }) : null);
+    m && m.notes ? el('div', { text: `notes: ${m.notes}` }) : null].filter(Boolean));
   if (m) renderTakeList($('session-takes'), m.takes || [], m);
 }
 
@@ -452,6 +452,7 @@ async function showShotImage(take, cell, ev, arrivedAt) {
     drawHistogram(cell.querySelector('.shot-hist'), stats);
     const sat = cell.querySelector('.shot-sat');
     sat.textContent = `saturated ${percent(stats.saturatedFraction)}`;
+    sat.title = 'fraction of the preview at full scale (255)';
     sat.classList.toggle('bad', stats.saturatedFraction > 0.01);
   } catch (e) {
     cell.querySelector('.shot-thumb').replaceChildren(el('div', { class: 'thumb-missing', text: 'no preview' }));
@@ -575,13 +576,13 @@ async function showTake(session, entry) {
     const cams = m.qc && m.qc.cameras ? Object.keys(m.qc.cameras) : (m.cameras || []).map((c) => c.id);
     renderPreviews(previews, entry.path, m.status === 'complete' ? cams : []);
     const timing = m.timing || {};
-    box.replaceChildren(
+    box.replaceChildren(...[
       el('h3', { text: `${m.take_id} · ${m.expression} · ${m.protocol && m.protocol.name}` }),
       el('div', { class: `qc-verdict qc-${v.kind}`, text: v.words }),
       (m.qc && m.qc.reasons && m.qc.reasons.length) ? el('ul', { class: 'qc-reasons' }, m.qc.reasons.map((r) => el('li', { text: r }))) : null,
       m.error ? el('div', { class: 'bad', text: `${m.error.reason}: ${m.error.message}` }) : null,
       el('div', { text: `${shots.length} shots · started ${m.started_at || '?'} · ${timing.actual_duration_ms !== undefined ? seconds(timing.actual_duration_ms) : ''} · re-shot ${timing.shots_retaken ?? 0}` }),
-      strip, previews);
+      strip, previews].filter(Boolean));
   } catch (e) {
     box.replaceChildren(el('div', { class: 'bad', text: `${entry.take_id}: ${errorWords(e)}` }));
   }
@@ -707,7 +708,7 @@ function onEvent(ev) {
       };
       renderQc();
       refreshSession();
-      if (state.browseSession) browseSession(state.browseSession).catch(() => {});
+      refreshBrowserSessions();
       break;
     case 'reconstruction.completed':
     case 'reconstruction.failed':

@@ -75,5 +75,5 @@ export function drawHistogram(canvas, stats) {
 export function percent(fraction) {
   if (fraction === undefined || fraction === null || Number.isNaN(fraction)) return '–';
   if (fraction > 0 && fraction < 0.001) return '<0.1 %';
-  return `${(fraction * 100).toFixed(1)} %`;
+  return fraction === 0 ? "0 %" : `${(fraction * 100).toFixed(1)} %`;
 }
