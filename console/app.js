@@ -179,6 +179,11 @@ function renderConnection(kind, detail = {}) {
     c.textContent = `DISCONNECTED: reconnecting in ${seconds(detail.retryInMs)}`;
     c.className = 'connection bad';
   }
+  if (kind !== 'connected' && state.status) {
+    // The last state we know, greyed: it may have changed meanwhile.
+    $('rig-state').textContent = `${STATE_WORDS[state.status.state] || state.status.state}?`;
+    $('rig-state').className = 'rig-state state-unknown';
+  }
   renderControls();
 }
 
