@@ -482,6 +482,13 @@ function verdictOf(qc) {
   return { kind: 'ok', words: 'QC OK: no retake needed' };
 }
 
+// capture.wait's qc has cameras.<id>.motion_score; the reconstruction.completed
+// event carries the camera's full metrics, with motion.score.
+function motionOf(m) {
+  const v = m.motion_score ?? (m.motion && m.motion.score);
+  return v === undefined || v === null ? '–' : Number(v).toFixed(3);
+}
+
 function renderQc() {
   const t = state.lastTake;
   if (!t) return;
@@ -498,7 +505,7 @@ function renderQc() {
   const cams = (t.qc && t.qc.cameras) || {};
   $('qc-metrics').replaceChildren(...Object.entries(cams).map(([id, m]) => el('div', { class: 'qc-cam' },
     el('strong', { text: id }),
-    ` valid ${percent(m.valid_fraction)} · saturated ${percent(m.saturated_fraction)} · motion ${m.motion_score === undefined || m.motion_score === null ? '–' : Number(m.motion_score).toFixed(3)}`)));
+    ` valid ${percent(m.valid_fraction)} · saturated ${percent(m.saturated_fraction)} · motion ${motionOf(m)}`)));
   renderPreviews($('qc-previews'), t.path, t.qc && t.qc.state === 'done' ? Object.keys(cams) : []);
 }
 

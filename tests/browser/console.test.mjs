@@ -22,7 +22,10 @@ let browser;
 let operator; // the operator's page, kept across the steps
 const figures = {};
 
+// Full-page screenshots; the sticky top bar is pinned to the top for them
+// (a full-page capture would otherwise draw it where the viewport ended).
 async function snap(page, name) {
+  await page.addStyleTag({ content: '.topbar { position: static !important; }' });
   await page.screenshot({ path: path.join(SHOTS_DIR, `${name}.png`), fullPage: true });
 }
 
