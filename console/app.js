@@ -506,19 +506,27 @@ function renderQc() {
   $('qc-metrics').replaceChildren(...Object.entries(cams).map(([id, m]) => el('div', { class: 'qc-cam' },
     el('strong', { text: id }),
     ` valid ${percent(m.valid_fraction)} · saturated ${percent(m.saturated_fraction)} · motion ${motionOf(m)}`)));
-  renderPreviews($('qc-previews'), t.path, t.qc && t.qc.state === 'done' ? Object.keys(cams) : []);
+  renderPreviews($('qc-previews'), t.path, t.qc && t.qc.state === 'done' ? Object.keys(cams) : [], t.geometry);
 }
 
 // The reconstruction's pictures of a take (docs/reconstruction.md "Outputs";
 // recon/geometry/<camera>/preview.png when the take had geometry). A picture
 // that is not there is left out.
-function renderPreviews(box, takePath, cams) {
+// `geometry` is reconstruction.completed's geometry part when the event was
+// seen ({outputs: {<camera>: {dir, mesh, ...}}} or {skipped}); without it
+// (a take read from disk) the mesh preview is looked for at its place.
+function renderPreviews(box, takePath, cams, geometry) {
   const items = [];
   for (const cam of cams) {
     for (const [file, label] of [['normal_diffuse.png', 'normals'], ['albedo_diffuse.png', 'albedo'], ['contact_sheet.png', 'contact sheet']]) {
       items.push({ path: `${takePath}/recon/${cam}/${file}`, label: `${cam} ${label}` });
     }
-    items.push({ path: `${takePath}/recon/geometry/${cam}/preview.png`, label: `${cam} mesh`, mesh: `${takePath}/recon/geometry/${cam}/mesh.ply` });
+  }
+  const meshDirs = geometry === undefined
+    ? cams.map((cam) => [cam, `${takePath}/recon/geometry/${cam}`])
+    : Object.entries((geometry && geometry.outputs) || {}).map(([cam, o]) => [cam, o.dir || `${takePath}/recon/geometry/${cam}`]);
+  for (const [cam, dir] of meshDirs) {
+    items.push({ path: `${dir}/preview.png`, label: `${cam} mesh`, mesh: `${dir}/mesh.ply` });
   }
   box.replaceChildren(...items.map((it) => {
     const url = filesUrl(it.path);
@@ -728,6 +736,7 @@ function onEvent(ev) {
         state.lastTake.qc = ev.type === 'reconstruction.completed'
           ? { state: 'done', ...ev.metrics, seconds: ev.seconds }
           : { state: 'failed', reason: ev.reason, message: ev.message };
+        state.lastTake.geometry = ev.geometry === undefined ? null : ev.geometry;
         renderQc();
       }
       break;
