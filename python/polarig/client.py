@@ -84,6 +84,8 @@ class _LineTransport:
             self._sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
+
+    def abort(self) -> None:
         self._sock.close()
 
 
@@ -110,7 +112,15 @@ class _WebSocketTransport:
             return msg.decode("utf-8", "replace")
 
     def close(self) -> None:
-        self._ws.close()
+        # The reader thread is in recv(): it receives the server's answering
+        # close frame and ends; only the frame is sent from here.
+        try:
+            self._ws.start_close()
+        except OSError:
+            pass
+
+    def abort(self) -> None:
+        self._ws.abort()
 
 
 # --- the client ---------------------------------------------------------------
@@ -161,12 +171,16 @@ class Client:
     def closed(self) -> bool:
         return self._closed is not None
 
-    def close(self) -> None:
+    def close(self, timeout: float = 2.0) -> None:
+        """Closes the connection (the WebSocket close handshake, waiting at
+        most `timeout` seconds for it); pending calls fail with ConnectionClosed."""
         try:
             self._transport.close()
         except OSError:
             pass
-        self._reader.join(timeout=5)
+        self._reader.join(timeout=timeout)
+        self._transport.abort()
+        self._reader.join(timeout=timeout)
         self._mark_closed(ConnectionClosed(f"connection to {self.description} closed by the client"))
 
     def _mark_closed(self, err: PolarigError) -> None:

@@ -186,6 +186,17 @@ class WebSocket:
         finally:
             self._finish()
 
+    def start_close(self, code: int = 1000, reason: str = "") -> None:
+        """Sends the close frame only, for when another thread is receiving:
+        its recv() then sees the server's close frame and ends."""
+        if not self.closed and not self._close_sent:
+            self._send_close(code, reason)
+
+    def abort(self) -> None:
+        """Closes the socket now, handshake done or not."""
+        if not self.closed:
+            self._finish()
+
     def _send_close(self, code: int | None, reason: str = "") -> None:
         payload = b"" if code is None else struct.pack("!H", code) + reason.encode("utf-8")[:123]
         try:
