@@ -42,6 +42,7 @@ function median(xs) {
 }
 
 before(async () => {
+  fs.rmSync(SHOTS_DIR, { recursive: true, force: true }); // only this run's pictures
   fs.mkdirSync(SHOTS_DIR, { recursive: true });
   daemon = await startDaemon(POLARIGD);
   browser = await chromium.launch({ executablePath: CHROMIUM, timeout: 30000 });
@@ -94,6 +95,24 @@ test('an operator logs in and sees the rig; first paint measured on reload', asy
   assert.ok(paint.firstContentfulPaintMs !== null, 'chromium reported no first-contentful-paint');
 });
 
+// A take on the simulated rig can fail when the machine is loaded (a sim
+// camera renders each frame on the CPU; a frame later than its deadline is
+// re-shot up to sequencer.max_retries, then the take fails naming the camera).
+// The page must show that in words; the test then captures again, at most
+// MAX_TAKE_ATTEMPTS times, and says so.
+const MAX_TAKE_ATTEMPTS = 3;
+const takeIds = {};
+
+// Waits until a take of `expression` other than `previousId` has ended in
+// the strip; returns [take_id, status].
+async function takeEnd(page, expression, previousId, timeoutMs) {
+  const handle = await page.waitForFunction(([expr, prev]) => {
+    const m = document.querySelector('#take-title').textContent.match(/^Take (\w+): (\S+) \((.*)\)$/);
+    return m && m[3] === expr && m[2] !== prev ? [m[2], m[1]] : null;
+  }, [expression, previousId], { timeout: timeoutMs });
+  return handle.jsonValue();
+}
+
 test('open a session, capture an expression: 15 thumbnails arrive, then the QC verdict', async () => {
   const page = operator;
   await page.fill('#session-subject', 'emily');
@@ -103,25 +122,46 @@ test('open a session, capture an expression: 15 thumbnails arrive, then the QC v
   await page.locator('#session-current').filter({ hasText: 'operator ana' }).waitFor({ timeout: 10000 });
   await snap(page, '03-session-open');
 
-  await page.fill('#capture-expression', 'smile');
-  await page.click('#capture-form button[type=submit]');
-  await page.locator('#take-title').filter({ hasText: '001-smile' }).waitFor({ timeout: 15000 });
+  let takeId = null;
+  let previous = null;
+  for (let attempt = 1; attempt <= MAX_TAKE_ATTEMPTS && !takeId; attempt += 1) {
+    await page.locator('#capture-form button[type=submit]:not([disabled])').waitFor({ timeout: 15000 });
+    await page.fill('#capture-expression', 'smile');
+    await page.click('#capture-form button[type=submit]');
+    const [id, status] = await takeEnd(page, 'smile', previous, 60000);
+    previous = id;
+    if (status === 'complete') {
+      takeId = id;
+    } else {
+      const why = await page.textContent('#qc-verdict');
+      assert.match(why, new RegExp(`${id}: Take ${status}`), 'a failed take is shown with its status');
+      await snap(page, `04-take-${id}-${status}`);
+      console.log(`take ${id} ended ${status} (machine load?): "${why}"; capturing again`);
+    }
+  }
+  assert.ok(takeId, `no complete take in ${MAX_TAKE_ATTEMPTS} attempts`);
+  takeIds.smile = takeId;
   const thumbs = page.locator('#strip .shot.done img.thumb');
-  await page.waitForFunction(() => document.querySelectorAll('#strip .shot.done img.thumb').length === 15, null, { timeout: 60000 });
+  try {
+    await page.waitForFunction(() => document.querySelectorAll('#strip .shot.done img.thumb').length === 15, null, { timeout: 30000 });
+  } catch (e) {
+    await snap(page, '04-take-strip-FAILED');
+    const cells = await page.evaluate(() => [...document.querySelectorAll('#strip .shot')].map((c) => `${c.className} ${c.title}`));
+    throw new Error(`${e.message}\ncells: ${cells.join('\n')}`);
+  }
   assert.equal(await thumbs.count(), 15);
   const labels = await page.locator('#strip .shot .shot-label').allTextContents();
   assert.ok(labels.every((l) => /^(dark|full|[xyz][+-]|point:\d+) (cross|parallel)$/.test(l)), labels.join('|'));
   const sat = await page.locator('#strip .shot .shot-sat').allTextContents();
-  assert.ok(sat.every((s) => /^saturated /.test(s)), sat.join('|'));
-  await page.locator('#take-title').filter({ hasText: 'complete' }).waitFor({ timeout: 30000 });
+  assert.ok(sat.every((x) => /^saturated /.test(x)), sat.join('|'));
   await snap(page, '04-take-strip');
 
-  await page.locator('#qc-verdict').filter({ hasText: /QC OK|RETAKE ADVISED/ }).waitFor({ timeout: 120000 });
+  await page.locator('#qc-verdict').filter({ hasText: takeId }).filter({ hasText: /QC OK|RETAKE ADVISED/ }).waitFor({ timeout: 120000 });
   await page.locator('#qc-previews img').first().waitFor({ timeout: 15000 });
   await page.waitForFunction(() => [...document.querySelectorAll('#qc-previews img')].some((i) => i.complete && i.naturalWidth > 0), null, { timeout: 15000 });
   await snap(page, '05-qc-verdict');
 
-  const lat = await page.evaluate(() => window.polarigMetrics.thumbnails.filter((t) => t.take_id === '001-smile').map((t) => t.eventToScreenMs));
+  const lat = await page.evaluate((id) => window.polarigMetrics.thumbnails.filter((t) => t.take_id === id).map((t) => t.eventToScreenMs), takeId);
   assert.equal(lat.length, 15);
   figures.thumbnailAfterShotCompletedMs = { median: median(lat), max: Math.max(...lat), all: lat.map((x) => Math.round(x)) };
   console.log(`shot thumbnail on screen after its shot.completed: median ${median(lat).toFixed(0)} ms, max ${Math.max(...lat).toFixed(0)} ms over 15 shots (target <= 300 ms)`);
@@ -135,16 +175,27 @@ test('a queue with a hold shows the prompt large; continue runs the take', async
   await page.fill('#queue-prompt', prompt);
   await page.click('#queue-form button[type=submit]');
   await page.locator('#queue-items').filter({ hasText: 'blink' }).waitFor({ timeout: 10000 });
-  await page.locator('#queue-start:not([disabled])').waitFor({ timeout: 10000 });
-  await page.click('#queue-start');
-  await page.locator('#hold').waitFor({ state: 'visible', timeout: 15000 });
-  assert.equal((await page.textContent('#hold-prompt')).trim(), prompt);
-  await page.locator('#rig-state').filter({ hasText: 'HOLDING' }).waitFor({ timeout: 10000 });
-  await snap(page, '06-hold-prompt');
-  await page.locator('#queue-continue:not([disabled])').waitFor({ timeout: 5000 });
-  await page.click('#queue-continue');
-  await page.locator('#hold').waitFor({ state: 'hidden', timeout: 15000 });
-  await page.locator('#take-title').filter({ hasText: '002-blink' }).filter({ hasText: 'complete' }).waitFor({ timeout: 60000 });
+  let takeId = null;
+  let previous = null;
+  // A failed take puts its item back at the queue's front (hold and prompt
+  // kept) and stops the queue: start it again.
+  for (let attempt = 1; attempt <= MAX_TAKE_ATTEMPTS && !takeId; attempt += 1) {
+    await page.locator('#queue-start:not([disabled])').waitFor({ timeout: 15000 });
+    await page.click('#queue-start');
+    await page.locator('#hold').waitFor({ state: 'visible', timeout: 15000 });
+    assert.equal((await page.textContent('#hold-prompt')).trim(), prompt);
+    await page.locator('#rig-state').filter({ hasText: 'HOLDING' }).waitFor({ timeout: 10000 });
+    if (attempt === 1) await snap(page, '06-hold-prompt');
+    await page.locator('#queue-continue:not([disabled])').waitFor({ timeout: 5000 });
+    await page.click('#queue-continue');
+    await page.locator('#hold').waitFor({ state: 'hidden', timeout: 15000 });
+    const [id, status] = await takeEnd(page, 'blink', previous, 60000);
+    previous = id;
+    if (status === 'complete') takeId = id;
+    else console.log(`queued take ${id} ended ${status} (machine load?); starting the queue again`);
+  }
+  assert.ok(takeId, `no complete queued take in ${MAX_TAKE_ATTEMPTS} attempts`);
+  takeIds.blink = takeId;
   await snap(page, '07-after-continue');
 });
 
@@ -153,13 +204,13 @@ test('a viewer sees the take and cannot start one', async () => {
   const page = await ctx.newPage();
   await login(page, VIEWER_TOKEN);
   await page.locator('#role').filter({ hasText: 'VIEWER' }).waitFor({ timeout: 15000 });
-  await page.locator('#session-takes').filter({ hasText: '001-smile' }).waitFor({ timeout: 15000 });
-  await page.locator('#qc-verdict').filter({ hasText: '002-blink' }).waitFor({ timeout: 15000 });
+  await page.locator('#session-takes').filter({ hasText: takeIds.smile }).waitFor({ timeout: 15000 });
+  await page.locator('#qc-verdict').filter({ hasText: takeIds.blink }).waitFor({ timeout: 15000 });
   assert.equal(await page.isDisabled('#capture-form button[type=submit]'), true);
   const enabled = await page.evaluate(() => [...document.querySelectorAll('.ctl')].filter((e) => !e.disabled).map((e) => e.id || e.textContent));
   assert.deepEqual(enabled, [], `controls a viewer could use: ${enabled}`);
   // The take browser opens a take for a viewer too.
-  await page.locator('#browse-takes button', { hasText: '001-smile' }).click();
+  await page.locator('#browse-takes button', { hasText: takeIds.smile }).click();
   await page.waitForFunction(() => document.querySelectorAll('#browse-detail img.thumb').length === 15, null, { timeout: 15000 });
   // And the server refuses a viewer's capture.start whatever the page does.
   const refusal = await page.evaluate((token) => new Promise((resolve) => {

@@ -1,6 +1,7 @@
 """Starts the real polarigd on the embedded simulated rig in a temporary
 directory for the Python client's tests (POLARIGD names the binary)."""
 
+import json
 import os
 import shutil
 import signal
@@ -10,6 +11,26 @@ import tempfile
 import time
 
 POLARIGD = os.environ.get("POLARIGD", "")
+SOURCE_DIR = os.environ.get("POLARIG_SOURCE_DIR",
+                            os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+
+
+def sim_rig_config(path: str, tcp: str | None = None) -> str:
+    """Writes the simulated rig's config (config/rig.sim.json, the embedded
+    rig's source) to `path` with deadlines for a loaded machine: these tests
+    are about the client, and a sim camera that renders late on a busy 2-core
+    box would otherwise fail a take now and then. `tcp` adds server.tcp."""
+    with open(os.path.join(SOURCE_DIR, "config", "rig.sim.json")) as f:
+        rig = json.load(f)
+    seq = rig.setdefault("sequencer", {})
+    seq["frame_timeout_ms"] = 2000
+    seq["max_retries"] = 10
+    seq["max_shot_slip_ms"] = 0
+    if tcp:
+        rig.setdefault("server", {})["tcp"] = tcp
+    with open(path, "w") as f:
+        json.dump(rig, f)
+    return path
 
 
 def free_port() -> int:
@@ -20,7 +41,7 @@ def free_port() -> int:
 
 
 class Daemon:
-    def __init__(self, extra_args=(), tokens=None):
+    def __init__(self, extra_args=(), tokens=None, tcp=None):
         if not POLARIGD or not os.access(POLARIGD, os.X_OK):
             raise RuntimeError(f"POLARIGD={POLARIGD!r} is not an executable polarigd")
         self.dir = tempfile.mkdtemp(prefix="polarig-pytest.")
@@ -28,7 +49,9 @@ class Daemon:
         self.storage = os.path.join(self.dir, "data")
         self.log_path = os.path.join(self.dir, "polarigd.log")
         self.tokens_file = None
-        args = [POLARIGD, "--socket", self.socket, "--storage", self.storage, "--log-level", "debug"]
+        config = sim_rig_config(os.path.join(self.dir, "rig.json"), tcp)
+        args = [POLARIGD, "--config", config, "--socket", self.socket, "--storage", self.storage,
+                "--log-level", "debug"]
         if tokens:
             self.tokens_file = os.path.join(self.dir, "tokens")
             fd = os.open(self.tokens_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)

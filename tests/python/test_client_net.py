@@ -16,7 +16,6 @@ from polarig import websocket as ws  # noqa: E402
 
 OPERATOR = "op-5c1f0e9d8b7a6c5d4e3f2a1b0c9d8e7f"
 VIEWER = "view-0a1b2c3d4e5f60718293a4b5c6d7e8f9"
-SOURCE_DIR = os.environ.get("POLARIG_SOURCE_DIR", os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 class NetworkClient(unittest.TestCase):
@@ -24,17 +23,7 @@ class NetworkClient(unittest.TestCase):
     def setUpClass(cls):
         cls.tcp_port = free_port()
         cls.http_port = free_port()
-        # The embedded rig's config file with the TCP listener added; --http
-        # and --tokens as PROTOCOL.md gives them.
-        with open(os.path.join(SOURCE_DIR, "config", "rig.sim.json")) as f:
-            rig = json.load(f)
-        rig.setdefault("server", {})["tcp"] = f"127.0.0.1:{cls.tcp_port}"
-        import tempfile
-        cls.config_dir = tempfile.mkdtemp(prefix="polarig-pynet.")
-        config = os.path.join(cls.config_dir, "rig.json")
-        with open(config, "w") as f:
-            json.dump(rig, f)
-        cls.daemon = Daemon(["--config", config, "--http", f"127.0.0.1:{cls.http_port}"],
+        cls.daemon = Daemon(["--http", f"127.0.0.1:{cls.http_port}"], tcp=f"127.0.0.1:{cls.tcp_port}",
                             tokens=[("operator", OPERATOR), ("viewer", VIEWER)])
         cls.daemon.wait_tcp(cls.tcp_port)
         cls.daemon.wait_tcp(cls.http_port)
@@ -45,8 +34,6 @@ class NetworkClient(unittest.TestCase):
     def tearDownClass(cls):
         status = cls.daemon.stop()
         cls.daemon.cleanup()
-        import shutil
-        shutil.rmtree(cls.config_dir, ignore_errors=True)
         if status != 0:
             raise AssertionError(f"polarigd exited {status} on SIGTERM")
 
@@ -83,7 +70,7 @@ class NetworkClient(unittest.TestCase):
                 self.assertEqual(cm.exception.reason, "login_required")
 
     def test_token_file(self):
-        path = os.path.join(self.config_dir, "my-token")
+        path = os.path.join(self.daemon.dir, "my-token")
         with open(path, "w") as f:
             f.write("# the operator's token\nviewer " + VIEWER + "\n")
         c = polarig.connect(self.ws_url, token_file=path)

@@ -1,4 +1,4 @@
-"""The Python client against a real polarigd on the simulated rig, over the
+"""The Python client against a real polarigd on the simulated rig (daemon.py), over the
 Unix socket: calls, errors as exceptions, events, the capture and queue
 helpers, the lock, and every wait's deadline."""
 
