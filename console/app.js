@@ -405,6 +405,26 @@ async function followResumedTake(take) {
   }
 }
 
+// A page opened after a take (a viewer arriving, a reconnect) shows that
+// take's shots from its take.json.
+function showEndedTakeInStrip(manifest, path) {
+  const shots = (manifest.protocol && manifest.protocol.shots) || [];
+  beginTake({ take_id: manifest.take_id, expression: manifest.expression, shots: shots.length, path: null });
+  const take = state.take;
+  take.path = path;
+  take.status = manifest.status;
+  shots.forEach((sh, i) => { const c = take.cells.get(i); if (c) c.querySelector('.shot-label').textContent = `${sh.pattern} ${sh.polarization}`; });
+  for (const shot of manifest.shots || []) {
+    if (shot.superseded) continue;
+    take.shotsDone += 1;
+    fillShot(take, {
+      take_id: take.take_id, shot: shot.index, pattern: shot.pattern, polarization: shot.polarization,
+      frames: shot.frames.map((f) => ({ camera: f.camera, file: `${path}/${f.file}` })),
+    }, null);
+  }
+  renderTakeHead();
+}
+
 function renderTakeHead() {
   const t = state.take;
   if (!t) return;
@@ -664,6 +684,7 @@ async function refreshLastTake() {
     const m = await fetchJson(`${t.path}/take.json`);
     state.lastTake = { take_id: m.take_id, expression: m.expression, status: m.status, path: t.path, qc: m.qc, error: m.error };
     renderQc();
+    if (!state.take) showEndedTakeInStrip(m, t.path);
   } catch { /* not readable now */ }
 }
 

@@ -206,6 +206,9 @@ test('a viewer sees the take and cannot start one', async () => {
   await page.locator('#role').filter({ hasText: 'VIEWER' }).waitFor({ timeout: 15000 });
   await page.locator('#session-takes').filter({ hasText: takeIds.smile }).waitFor({ timeout: 15000 });
   await page.locator('#qc-verdict').filter({ hasText: takeIds.blink }).waitFor({ timeout: 15000 });
+  // The last take's strip, from its take.json: the viewer came after it.
+  await page.locator('#take-title').filter({ hasText: takeIds.blink }).waitFor({ timeout: 15000 });
+  await page.waitForFunction(() => document.querySelectorAll('#strip .shot.done img.thumb').length === 15, null, { timeout: 15000 });
   assert.equal(await page.isDisabled('#capture-form button[type=submit]'), true);
   const enabled = await page.evaluate(() => [...document.querySelectorAll('.ctl')].filter((e) => !e.disabled).map((e) => e.id || e.textContent));
   assert.deepEqual(enabled, [], `controls a viewer could use: ${enabled}`);
