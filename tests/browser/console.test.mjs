@@ -232,15 +232,77 @@ test('a viewer sees the take and cannot start one', async () => {
   await ctx.close();
 });
 
+test('pause after this take, resume, and abort, from the capture buttons', async () => {
+  const page = operator;
+  const queue = async (names) => {
+    for (const n of names) {
+      await page.fill('#queue-expression', n);
+      await page.click('#queue-form button[type=submit]');
+      await page.locator('#queue-items').filter({ hasText: n }).waitFor({ timeout: 10000 });
+    }
+  };
+  await queue(['brows-up', 'jaw-open', 'pucker']);
+  await page.click('#queue-start');
+  await page.locator('#pause-deferred:not([disabled])').waitFor({ timeout: 10000 });
+  await page.click('#pause-deferred');
+  await page.locator('#rig-state').filter({ hasText: 'PAUSED' }).waitFor({ timeout: 30000 });
+  await snap(page, '09-paused');
+  await page.click('#resume');
+  await page.locator('#rig-state').filter({ hasText: /CAPTURING|IDLE|FAULT/ }).waitFor({ timeout: 15000 });
+  const queueAtRest = () => page.waitForFunction(() => document.querySelector('#queue-running').textContent === 'stopped'
+    && /^(IDLE|FAULT)$/.test(document.querySelector('#rig-state').textContent), null, { timeout: 60000 });
+  for (let attempt = 1; ; attempt += 1) {
+    await queueAtRest();
+    const left = await page.locator('#queue-items li').count();
+    if (left === 0) break;
+    // A take that failed under load goes back to the queue's front and stops it.
+    assert.ok(attempt < MAX_TAKE_ATTEMPTS, `the queue stopped ${attempt} times with ${left} items left`);
+    console.log(`queue stopped with ${left} items left (a take failed under load?); starting it again`);
+    await page.click('#queue-start');
+    await page.locator('#queue-running').filter({ hasText: 'running' }).waitFor({ timeout: 15000 });
+  }
+
+  await queue(['smirk', 'frown']);
+  await page.click('#queue-start');
+  await page.locator('#abort:not([disabled])').waitFor({ timeout: 10000 });
+  await page.click('#abort');
+  await page.locator('#queue-running').filter({ hasText: 'stopped' }).waitFor({ timeout: 30000 });
+  await page.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 30000 });
+  // The abort stopped the queue: frown, at least, was never captured.
+  assert.match(await page.textContent('#queue-items'), /frown/);
+  await snap(page, '10-aborted');
+  await page.click('#queue-clear');
+  await page.locator('#queue-items li').first().waitFor({ state: 'detached', timeout: 10000 });
+});
+
+test('a simulated device fault is shown in words, and cleared', async () => {
+  const page = operator;
+  await page.selectOption('#sim-device', 'polarizer');
+  await page.selectOption('#sim-fault', 'disconnect');
+  await page.click('#sim-form button[type=submit]');
+  const row = page.locator('#devices tbody tr', { has: page.locator('td.dev-id', { hasText: /^polarizer$/ }) });
+  const stateIs = (want) => page.waitForFunction((w) => [...document.querySelectorAll('#devices tbody tr')]
+    .some((tr) => tr.querySelector('.dev-id').textContent === 'polarizer' && tr.querySelector('.dev-state').textContent === w), want, { timeout: 15000 });
+  await stateIs('disconnected');
+  await page.locator('#rig-state').filter({ hasText: 'FAULT' }).waitFor({ timeout: 15000 });
+  const words = await row.locator('td').nth(3).textContent();
+  assert.ok(words.length > 10, `what is wrong, in words: "${words}"`);
+  await snap(page, '11-device-fault');
+  await page.selectOption('#sim-fault', 'reconnect');
+  await page.click('#sim-form button[type=submit]');
+  await stateIs('ok');
+  await page.locator('#rig-state').filter({ hasText: 'IDLE' }).waitFor({ timeout: 15000 });
+});
+
 test('the page says "disconnected" while polarigd restarts, then reconnects by itself', async () => {
   const page = operator;
   await daemon.stop();
   await page.locator('#connection').filter({ hasText: 'DISCONNECTED' }).waitFor({ timeout: 15000 });
-  await snap(page, '09-disconnected');
+  await snap(page, '12-disconnected');
   await daemon.restart();
   await page.locator('#connection').filter({ hasText: /^connected$/ }).waitFor({ timeout: 30000 });
   // Re-read after the restart: the session was closed by recovery.
   await page.locator('#session-current').filter({ hasText: 'No session open' }).waitFor({ timeout: 15000 });
   await page.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 10000 });
-  await snap(page, '10-reconnected');
+  await snap(page, '13-reconnected');
 });
