@@ -730,8 +730,11 @@ function onEvent(ev) {
       if (state.take && state.take.take_id === ev.take_id) {
         const cell = state.take.cells.get(ev.shot);
         if (cell && !cell.classList.contains('done')) {
-          cell.classList.add('retry');
-          cell.querySelector('.shot-sat').textContent = `re-shooting: ${ev.reason}`;
+          // `cancelled`: the take stopped before this shot's frames came.
+          const cancelled = ev.reason === 'cancelled';
+          cell.classList.toggle('retry', !cancelled);
+          cell.querySelector('.shot-sat').textContent = cancelled ? 'not taken' : `re-shooting: ${ev.reason}`;
+          cell.title = ev.message || '';
         }
       }
       break;
