@@ -180,9 +180,14 @@ TEST(Crash, KilledAtHundredsOfPointsLosesNoAcknowledgedFrame) {
     c.ok("events.subscribe", {{"topics", {"shot.", "take.", "reconstruction."}}});
     c.ok("session.open", {{"subject", "crash"}});
     const json t = c.ok("capture.start", {{"expression", "e" + std::to_string(point)}});
-    // Uniform over the take (about 0.3 s here) and its reconstruction.
-    const auto kill_at = std::chrono::steady_clock::now() +
-                         std::chrono::microseconds(std::uniform_int_distribution<int>(0, 600000)(rng));
+    // Uniform over the take (about 0.3 s here) and its reconstruction. Every
+    // third point waits for the take's end first, then kills within 100 ms:
+    // on a loaded machine the take alone outlasts the uniform window, and
+    // the reconstruction would never be hit.
+    const bool after_take = point % 3 == 2;
+    auto kill_at = std::chrono::steady_clock::now() +
+                   (after_take ? std::chrono::microseconds(30'000'000)
+                               : std::chrono::microseconds(std::uniform_int_distribution<int>(0, 600000)(rng)));
     std::string phase = "take start";
     while (std::chrono::steady_clock::now() < kill_at) {
       const auto left = std::chrono::duration_cast<milliseconds>(kill_at - std::chrono::steady_clock::now());
@@ -194,6 +199,9 @@ TEST(Crash, KilledAtHundredsOfPointsLosesNoAcknowledgedFrame) {
         phase = "shots";
       } else if (type.rfind("take.", 0) == 0 && type != "take.started") {
         phase = "reconstruction";
+        if (after_take)
+          kill_at = std::chrono::steady_clock::now() +
+                    std::chrono::microseconds(std::uniform_int_distribution<int>(0, 100000)(rng));
       } else if (type.rfind("reconstruction.", 0) == 0) {
         phase = "idle";
       }
