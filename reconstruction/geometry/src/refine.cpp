@@ -55,14 +55,31 @@ cv::Mat cameraNormals(const cv::Mat& grid, const cv::Mat& depth) {
 }
 
 // A masked Gaussian of a vector field (normalised convolution), renormalised.
+// A wide Gaussian runs on an image reduced by about sigma / 3 (area
+// averaging), then is interpolated back: what passes it is smooth on that
+// scale (19 samples per wavelength 2 pi sigma), and a 40 px Gaussian at full
+// size costs seconds per megapixel (329 taps per pass).
 cv::Mat smoothDirections(const cv::Mat& v, const cv::Mat& valid, double sigma) {
   cv::Mat w, vw, sv, sw;
   valid.convertTo(w, CV_32F, 1.0 / 255);
   cv::Mat w3;
   cv::merge(std::vector<cv::Mat>{w, w, w}, w3);
   vw = v.mul(w3);
-  cv::GaussianBlur(vw, sv, cv::Size(0, 0), sigma, sigma, cv::BORDER_CONSTANT);
-  cv::GaussianBlur(w, sw, cv::Size(0, 0), sigma, sigma, cv::BORDER_CONSTANT);
+  const int reduce = std::max(1, static_cast<int>(sigma / 3));
+  if (reduce > 1) {
+    const cv::Size small((v.cols + reduce - 1) / reduce, (v.rows + reduce - 1) / reduce);
+    cv::Mat vs, ws;
+    cv::resize(vw, vs, small, 0, 0, cv::INTER_AREA);
+    cv::resize(w, ws, small, 0, 0, cv::INTER_AREA);
+    const double s = sigma / reduce;
+    cv::GaussianBlur(vs, vs, cv::Size(0, 0), s, s, cv::BORDER_CONSTANT);
+    cv::GaussianBlur(ws, ws, cv::Size(0, 0), s, s, cv::BORDER_CONSTANT);
+    cv::resize(vs, sv, v.size(), 0, 0, cv::INTER_LINEAR);
+    cv::resize(ws, sw, v.size(), 0, 0, cv::INTER_LINEAR);
+  } else {
+    cv::GaussianBlur(vw, sv, cv::Size(0, 0), sigma, sigma, cv::BORDER_CONSTANT);
+    cv::GaussianBlur(w, sw, cv::Size(0, 0), sigma, sigma, cv::BORDER_CONSTANT);
+  }
   for (int y = 0; y < v.rows; ++y)
     for (int x = 0; x < v.cols; ++x) {
       cv::Vec3f& s = sv.at<cv::Vec3f>(y, x);
