@@ -193,6 +193,20 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
 
   const auto t2 = std::chrono::steady_clock::now();
   refineDisparity(Lf, Rf, disp, valid, opt.refine_window | 1, opt.subpixel_iterations);
+  // Mismatches SGBM's checks let through (grazing views, where the two
+  // cameras foreshorten the skin differently; occlusion edges) sit far from
+  // their neighbours: off by more than outlier_px from the 5x5 median of
+  // the valid disparities (a window mostly invalid has an invalid median).
+  std::size_t outliers = 0;
+  if (opt.outlier_px > 0) {
+    cv::Mat dm = disp.clone(), med;
+    dm.setTo(-1e4, valid == 0);
+    cv::medianBlur(dm, med, 5);
+    const cv::Mat keep = cv::abs(disp - med) <= opt.outlier_px;
+    outliers = static_cast<std::size_t>(cv::countNonZero(valid & ~keep));
+    valid &= keep;
+  }
+  info["outliers_rejected"] = outliers;
   const double t_refine = msSince(t2);
 
   // Onto the reference's own grid: each pixel's ray into the rectified

@@ -33,6 +33,9 @@ struct StereoOptions {
   int speckle_window = 100;      // SGBM speckle filter, pixels (0: off)
   int subpixel_iterations = 3;   // gradient refinement of SGBM's disparities on a window
   int refine_window = 7;         // its window, pixels (odd)
+  // A disparity further than this from the 5x5 median of its valid
+  // neighbours is a mismatch and dropped (pixels; 0: off).
+  double outlier_px = 1.0;
   // Match on an image reduced by this (>= 1; 0: auto, so that at most 384
   // disparities are searched: 12 MP sensors match at about 3 MP).
   double downscale = 0;
