@@ -521,6 +521,10 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
   recon->add_option("--lambda", recon_lambda, "refinement: weight of the stereo positions against the normals")
       ->check(CLI::Range(1e-6, 1.0))
       ->capture_default_str();
+  std::vector<std::string> recon_pairs;
+  recon->add_option("--pair", recon_pairs,
+                    "geometry: a stereo pair REF,OTHER (camera ids; repeatable; default: each camera with its nearest "
+                    "by baseline)");
   recon->callback([&, recon_cam_opt, recon_sd_opt, recon_ss_opt] {
     action = [&, recon_cam_opt, recon_sd_opt, recon_ss_opt](Context& ctx) {
       reconstruction::ReconOptions o;
@@ -539,6 +543,17 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       if (recon_dir.empty()) {
         ctx.err() << "polarig: reconstruct: TAKE_DIR or --session DIR is required\n";
         return kExitUsage;
+      }
+      // --pair checked before anything is written.
+      std::vector<std::pair<std::string, std::string>> pairs;
+      for (const std::string& p : recon_pairs) {
+        const auto comma = p.find(',');
+        if (comma == std::string::npos || comma == 0 || comma + 1 == p.size() ||
+            p.find(',', comma + 1) != std::string::npos) {
+          ctx.err() << "polarig: reconstruct: --pair \"" << p << "\": want REF,OTHER (two camera ids)\n";
+          return kExitUsage;
+        }
+        pairs.emplace_back(p.substr(0, comma), p.substr(comma + 1));
       }
       // Geometry when take.json has two calibrated cameras (SESSION_FORMAT.md
       // 1.1); decided before the maps so a bad manifest writes nothing.
@@ -579,6 +594,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
         g.threads = recon_threads;
         g.refine.lambda = recon_lambda;
         g.require_calibration = !recon_uncalibrated;
+        g.pairs = pairs;
         auto gr = geometry::reconstructGeometry(recon_dir, g);
         if (!gr) {
           ctx.err() << "polarig: reconstruct: geometry: " << gr.error().message << "\n";

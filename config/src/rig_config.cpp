@@ -543,6 +543,31 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
       o.probe_timeout_s = s.num("probe_timeout_s", 300.0, 1.0, 86400.0);
       s.noOthers();
     }
+    if (r.has("geometry")) {
+      Fields g(r.raw("geometry"), source, "reconstruction.geometry");
+      if (g.has("pairs")) {
+        const json& pairs = g.raw("pairs");
+        if (!pairs.is_array()) g.fail("pairs", "must be a list of [reference, other] camera id pairs");
+        std::set<std::pair<std::string, std::string>> seen;
+        for (std::size_t i = 0; i < pairs.size(); ++i) {
+          const std::string field = indexed("pairs", i);
+          const json& p = pairs[i];
+          if (!p.is_array() || p.size() != 2 || !p[0].is_string() || !p[1].is_string())
+            g.fail(field, "must be [reference, other]: two camera ids");
+          const std::string a = p[0].get<std::string>(), b = p[1].get<std::string>();
+          for (const std::string& id : {a, b}) {
+            bool camera = false;
+            for (const auto& d : rig.devices) camera = camera || (d.id == id && d.kind == drivers::DeviceKind::Camera);
+            if (!camera) g.fail(field, "names \"" + id + "\", which is not a camera of this rig");
+          }
+          if (a == b) g.fail(field, "pairs camera " + a + " with itself");
+          if (!seen.insert({std::min(a, b), std::max(a, b)}).second)
+            g.fail(field, "pairs " + a + " and " + b + " a second time");
+          rig.geometry_pairs.emplace_back(a, b);
+        }
+      }
+      g.noOthers();
+    }
     r.noOthers();
   }
   if (top.has("calibration")) {

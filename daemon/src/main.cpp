@@ -236,7 +236,7 @@ int main(int argc, char** argv) {
       recon = std::move(slurm);
     } else {
       recon = std::make_unique<daemon::ReconstructionWorker>(cfg.reconstruction_queue, reconOptions(cfg), publish,
-                                                             record_qc);
+                                                             record_qc, cfg.geometry_pairs);
     }
     service.setReconstruction(recon.get());
   }

@@ -29,9 +29,10 @@ nlohmann::json qcFromMetrics(const nlohmann::json& metrics, double seconds) {
 }
 
 ReconstructionWorker::ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options,
-                                           Publish publish, RecordQc record_qc)
+                                           Publish publish, RecordQc record_qc,
+                                           std::vector<std::pair<std::string, std::string>> geometry_pairs)
     : bound_(queue_bound), options_(std::move(options)), publish_(std::move(publish)),
-      record_qc_(std::move(record_qc)),
+      record_qc_(std::move(record_qc)), geometry_pairs_(std::move(geometry_pairs)),
       thread_([this] { run(); }) {}
 
 ReconstructionWorker::~ReconstructionWorker() { stop(); }
@@ -132,6 +133,7 @@ void ReconstructionWorker::run() {
         g.threads = options.threads;
         g.exr_compression = options.exr_compression;
         g.cancel = &cancel_;
+        g.pairs = geometry_pairs_;
         auto gr = geometry::reconstructGeometry(job.dir, g);
         if (gr) {
           geometry = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};

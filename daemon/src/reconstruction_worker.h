@@ -15,6 +15,8 @@
 #include <mutex>
 #include <string>
 #include <thread>
+#include <utility>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -25,9 +27,11 @@ namespace polarig::daemon {
 
 class ReconstructionWorker final : public ReconstructionRunner {
  public:
-  // `options` (motion threshold, normal filters) is used for every take.
+  // `options` (motion threshold, normal filters) is used for every take;
+  // `geometry_pairs` (reference, other) for its geometry (empty: nearest by baseline).
   ReconstructionWorker(std::size_t queue_bound, reconstruction::ReconOptions options, Publish publish,
-                       RecordQc record_qc = {});
+                       RecordQc record_qc = {},
+                       std::vector<std::pair<std::string, std::string>> geometry_pairs = {});
   ~ReconstructionWorker() override;
 
   std::string name() const override { return "local"; }
@@ -52,6 +56,7 @@ class ReconstructionWorker final : public ReconstructionRunner {
   const reconstruction::ReconOptions options_;
   Publish publish_;
   RecordQc record_qc_;
+  const std::vector<std::pair<std::string, std::string>> geometry_pairs_;
   mutable std::mutex mutex_;
   std::condition_variable cv_;
   std::deque<Job> jobs_;

@@ -80,6 +80,9 @@ struct RigConfig {
   std::optional<double> diffuse_normal_sigma_px, specular_normal_sigma_px;
   std::string reconstruction_runner = "local";    // "local" (in polarigd) or "slurm"
   SlurmOptions slurm;
+  // reconstruction.geometry.pairs: stereo pairs (reference, other camera id);
+  // empty: each camera with its nearest by baseline (docs/config.md).
+  std::vector<std::pair<std::string, std::string>> geometry_pairs;
   // A calibration file (`polarig calibrate`, SESSION_FORMAT.md "Calibration");
   // empty: none. Every take copies its cameras' calibration into take.json.
   std::filesystem::path calibration_file;
