@@ -1,17 +1,20 @@
 # The daemon plus the simulated rig, over the real socket. Each test starts
 # its own polarigd; RUN_SERIAL keeps them from fighting over two cores (timing).
-foreach(t capture faults bad_input lifecycle crash calibration)
+foreach(t capture faults bad_input lifecycle crash calibration geometry_accuracy)
   add_executable(sim_${t}_test ${t}_test.cpp)
   target_link_libraries(sim_${t}_test PRIVATE polarig_client nlohmann_json::nlohmann_json
-    opencv_core opencv_imgcodecs GTest::gtest GTest::gtest_main polarig_warnings)
+    opencv_core opencv_imgcodecs opencv_imgproc opencv_calib3d GTest::gtest GTest::gtest_main polarig_warnings)
   target_include_directories(sim_${t}_test PRIVATE ${OpenCV_INCLUDE_DIRS})
   target_compile_definitions(sim_${t}_test PRIVATE POLARIGD_BINARY="$<TARGET_FILE:polarigd>"
     POLARIG_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-    POLARIG_SIM_RIG_CONFIG="${PROJECT_SOURCE_DIR}/config/rig.sim.json")
-  add_dependencies(sim_${t}_test polarigd)
+    POLARIG_SIM_RIG_CONFIG="${PROJECT_SOURCE_DIR}/config/rig.sim.json"
+    POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>")
+  add_dependencies(sim_${t}_test polarigd polarig)
   set(labels sim)
   if(t STREQUAL "crash")
     set(labels "sim;crash")  # a minute of kill -9 and restart
+  elseif(t STREQUAL "geometry_accuracy")
+    set(labels "sim;accuracy")  # the face's ray cast at camera open: seconds
   endif()
   gtest_discover_tests(sim_${t}_test DISCOVERY_TIMEOUT 60
     PROPERTIES LABELS "${labels}" TIMEOUT 300 RUN_SERIAL TRUE)

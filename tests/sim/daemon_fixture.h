@@ -54,8 +54,10 @@ class Daemon {
   // the launcher gets polarigd's path and arguments after its own.
   void setLauncher(std::vector<std::string> launcher) { launcher_ = std::move(launcher); }
 
-  // Starts polarigd; returns once its socket answers (or fails the test).
-  void start(const std::vector<std::string>& extra = {}) {
+  // Starts polarigd; returns once its socket answers (or fails the test
+  // after `startup_s`: the sim face's ray cast at camera open takes a minute
+  // on a loaded machine).
+  void start(const std::vector<std::string>& extra = {}, int startup_s = 10) {
     std::vector<std::string> args = launcher_;
     for (const std::string& a : {std::string(POLARIGD_BINARY), std::string("--socket"), socket().string(),
                                  std::string("--storage"), storage().string(), std::string("--log-level"),
@@ -63,7 +65,8 @@ class Daemon {
       args.push_back(a);
     args.insert(args.end(), extra.begin(), extra.end());
     pid_ = spawn(args, log());
-    for (int i = 0; i < 400; ++i) {
+    const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(startup_s);
+    while (std::chrono::steady_clock::now() < deadline) {
       cli::Client c;
       if (c.connect(socket().string(), milliseconds(100)).ok()) return;
       int status = 0;
