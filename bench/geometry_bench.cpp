@@ -8,6 +8,7 @@
 //
 //   build/release/bin/geometry_bench [--runs N] [--refine-width W] [--take-width W] [--dir DIR] [--no-take]
 #include <stdlib.h>
+#include <sys/resource.h>
 
 #include <chrono>
 #include <cstdio>
@@ -32,6 +33,21 @@ namespace {
 
 double nowMs() {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+// CPU seconds of this process (all threads): on a shared machine the wall
+// time measures the load as much as the code, so both are printed.
+double cpuSeconds() {
+  rusage u{};
+  ::getrusage(RUSAGE_SELF, &u);
+  return static_cast<double>(u.ru_utime.tv_sec + u.ru_stime.tv_sec) +
+         static_cast<double>(u.ru_utime.tv_usec + u.ru_stime.tv_usec) * 1e-6;
+}
+
+// The 1-minute load average, to print beside the figures.
+double loadAverage() {
+  double l[1] = {0};
+  return ::getloadavg(l, 1) == 1 ? l[0] : -1;
 }
 
 cv::Mat noisy(const cv::Mat& normal, double deg, unsigned seed) {
@@ -86,9 +102,11 @@ int main(int argc, char** argv) {
       for (int x = 0; x < depth.cols; ++x)
         if (depth.at<float>(y, x) > 0) depth.at<float>(y, x) += static_cast<float>(g(rng));
     const cv::Mat normals = noisy(v.normal, 1.0, 2);
-    std::vector<double> total, solve, build, correct, its;
+    std::vector<double> total, solve, build, correct, its, cpu;
     for (int r = 0; r < runs; ++r) {
+      const double c0 = cpuSeconds();
       auto res = geometry::refineDepth(ref, depth, normals, {});
+      cpu.push_back(cpuSeconds() - c0);
       if (!res) {
         std::fprintf(stderr, "refine: %s\n", res.error().message.c_str());
         return 1;
@@ -100,10 +118,11 @@ int main(int argc, char** argv) {
       correct.push_back(t.value("normal_correction", 0.0));
       its.push_back(res->info.value("iterations", 0));
     }
-    std::printf("refinement, %dx%d (%.2f MP, %d px valid): median %.0f ms (target <= 1500 ms): normal correction "
-                "%.0f, build %.0f, CG solve %.0f (%.0f iterations)\n",
+    std::printf("refinement, %dx%d (%.2f MP, %d px valid): median %.0f ms (target <= 1500 ms; CPU %.2f s; load "
+                "average %.1f): normal correction %.0f, build %.0f, CG solve %.0f (%.0f iterations)\n",
                 ref.width, ref.height, ref.width * ref.height / 1e6, cv::countNonZero(v.mask), bench::median(total),
-                bench::median(correct), bench::median(build), bench::median(solve), bench::median(its));
+                bench::median(cpu), loadAverage(), bench::median(correct), bench::median(build), bench::median(solve),
+                bench::median(its));
   }
   if (no_take) return 0;
 
@@ -127,10 +146,12 @@ int main(int argc, char** argv) {
                                            .dump(2);
   std::printf("take: 2 cameras %dx%d (%.1f MP) rendered and written in %.1f s\n", ref.width, ref.height,
               ref.width * ref.height / 1e6, (nowMs() - r0) / 1000);
-  std::vector<double> total, load, rectify, sgbm, subpixel, tri, corr, build, solve, normals, write;
+  std::vector<double> total, load, rectify, sgbm, subpixel, tri, corr, build, solve, normals, write, cpu;
   json last;
   for (int r = 0; r < runs; ++r) {
+    const double c0 = cpuSeconds();
     auto res = geometry::reconstructGeometry(take, {});
+    cpu.push_back(cpuSeconds() - c0);
     if (!res) {
       std::fprintf(stderr, "geometry: %s\n", res.error().message.c_str());
       return 1;
@@ -152,8 +173,9 @@ int main(int argc, char** argv) {
   const double other_ms = bench::median(total) - bench::median(load) - bench::median(rectify) - bench::median(sgbm) -
                           bench::median(subpixel) - bench::median(tri) - bench::median(corr) - bench::median(build) -
                           bench::median(solve) - bench::median(normals) - bench::median(write);
-  std::printf("whole take's geometry: median %.2f s (target <= 20 s); coverage %.1f %%, %zu vertices, %zu faces\n",
-              bench::median(total) / 1000, 100 * last.value("coverage", 0.0),
+  std::printf("whole take's geometry: median %.2f s (target <= 20 s; CPU %.1f s; load average %.1f); coverage %.1f %%, "
+              "%zu vertices, %zu faces\n",
+              bench::median(total) / 1000, bench::median(cpu), loadAverage(), 100 * last.value("coverage", 0.0),
               last["mesh"].value("vertices", std::size_t{0}), last["mesh"].value("faces", std::size_t{0}));
   std::printf("  load maps %.0f ms | stereo: rectify %.0f, SGBM %.0f, subpixel %.0f, triangulate %.0f | refine: "
               "normal correction %.0f, build %.0f, CG %.0f, normals %.0f | write (EXR, PLY, PNG, fsync) %.0f | rest %.0f\n",
