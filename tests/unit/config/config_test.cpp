@@ -139,7 +139,9 @@ TEST(ConfigGeometry, PairsAreCameraIdsOfTheRigAndErrorsNameTheEntry) {
   const json cal = {{"width", 64}, {"height", 48}, {"fx", 100}, {"fy", 100}};
   j["devices"].push_back({{"id", "cam1"}, {"kind", "camera"}, {"backend", "sim"}, {"calibration", cal}});
   EXPECT_TRUE(parse(j).geometry_pairs.empty());  // default: nearest by baseline
-  j["reconstruction"] = {{"geometry", {{"pairs", {{"cam1", "cam0"}}}}}};
+  // json::array: nlohmann reads {{"a", "b"}} as an object.
+  const auto pair = [](const char* a, const char* b) { return json::array({a, b}); };
+  j["reconstruction"]["geometry"]["pairs"] = json::array({pair("cam1", "cam0")});
   const RigConfig rig = parse(j);
   ASSERT_EQ(rig.geometry_pairs.size(), 1u);
   EXPECT_EQ(rig.geometry_pairs[0], (std::pair<std::string, std::string>{"cam1", "cam0"}));
@@ -148,16 +150,16 @@ TEST(ConfigGeometry, PairsAreCameraIdsOfTheRigAndErrorsNameTheEntry) {
     k["reconstruction"]["geometry"]["pairs"] = pairs;
     return errorOf(k);
   };
-  EXPECT_NE(err({{"cam0", "cam1"}, {"cam0", "cam7"}})
+  EXPECT_NE(err(json::array({pair("cam0", "cam1"), pair("cam0", "cam7")}))
                 .find("/etc/polarig/rig.json: reconstruction.geometry.pairs[1]: names \"cam7\", which is not a camera "
                       "of this rig"),
             std::string::npos);
-  EXPECT_NE(err({{"cam0", "light"}}).find("pairs[0]: names \"light\", which is not a camera"), std::string::npos);
-  EXPECT_NE(err({{"cam0", "cam0"}}).find("pairs[0]: pairs camera cam0 with itself"), std::string::npos);
-  EXPECT_NE(err({{"cam0", "cam1"}, {"cam1", "cam0"}}).find("pairs[1]: pairs cam1 and cam0 a second time"),
+  EXPECT_NE(err(json::array({pair("cam0", "light")})).find("pairs[0]: names \"light\", which is not a camera"), std::string::npos);
+  EXPECT_NE(err(json::array({pair("cam0", "cam0")})).find("pairs[0]: pairs camera cam0 with itself"), std::string::npos);
+  EXPECT_NE(err(json::array({pair("cam0", "cam1"), pair("cam1", "cam0")})).find("pairs[1]: pairs cam1 and cam0 a second time"),
             std::string::npos);
-  EXPECT_NE(err({"cam0"}).find("pairs[0]: must be [reference, other]: two camera ids"), std::string::npos);
-  EXPECT_NE(err("cam0,cam1").find("reconstruction.geometry.pairs: must be a list"), std::string::npos);
+  EXPECT_NE(err(json::array({json::array({"cam0"})})).find("pairs[0]: must be [reference, other]: two camera ids"), std::string::npos);
+  EXPECT_NE(err(json("cam0,cam1")).find("reconstruction.geometry.pairs: must be a list"), std::string::npos);
   json k = j;
   k["reconstruction"]["geometry"]["pair"] = json::array();
   EXPECT_NE(errorOf(k).find("reconstruction.geometry"), std::string::npos) << errorOf(k);
