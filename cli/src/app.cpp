@@ -577,6 +577,9 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       } else {
         geometry::GeometryOptions g;
         g.threads = recon_threads;
+        // As the maps and polarigd's worker write theirs, so a take's files
+        // are the same whichever ran it (the slurm runner runs this).
+        g.exr_compression = o.exr_compression;
         g.refine.lambda = recon_lambda;
         g.require_calibration = !recon_uncalibrated;
         auto gr = geometry::reconstructGeometry(recon_dir, g);

@@ -17,6 +17,7 @@
 #include <spdlog/spdlog.h>
 
 #include "polarig/common/files.h"
+#include "polarig/geometry/geometry.h"
 
 namespace polarig::daemon {
 namespace fs = std::filesystem;
@@ -67,6 +68,25 @@ std::optional<json> readJsonFile(const fs::path& p) {
 // Task states that end a task (squeue(1) "JOB STATE CODES").
 const char* const kTerminal[] = {"COMPLETED", "FAILED",    "CANCELLED", "TIMEOUT", "NODE_FAIL", "OUT_OF_MEMORY",
                                  "PREEMPTED", "BOOT_FAIL", "DEADLINE",  "REVOKED", "SPECIAL_EXIT"};
+
+// Task indices "3", "0-3", "1,3", "0-7%2" (an array's pending remainder).
+void addTaskIndices(const std::string& ids, const SlurmTaskState& st, std::map<int, SlurmTaskState>& tasks) {
+  std::istringstream parts(ids.substr(0, ids.find('%')));
+  for (std::string part; std::getline(parts, part, ',');) {
+    if (part.empty() || !std::isdigit(static_cast<unsigned char>(part[0]))) continue;
+    const auto dash = part.find('-');
+    const int lo = std::atoi(part.c_str());
+    const int hi = dash == std::string::npos ? lo : std::atoi(part.c_str() + dash + 1);
+    for (int i = lo; i <= hi && i - lo < 100000; ++i) tasks[i] = st;
+  }
+}
+
+// sbatch --parsable: "JOBID" or "JOBID;CLUSTER"; nullopt if it failed.
+std::optional<std::string> submittedJobId(const CommandResult& r) {
+  const std::string id = trimmed(r.out.substr(0, r.out.find(';')));
+  if (r.exit_code != 0 || id.empty() || id.find_first_not_of("0123456789") != std::string::npos) return std::nullopt;
+  return id;
+}
 
 }  // namespace
 
@@ -160,15 +180,35 @@ std::map<int, SlurmTaskState> parseScontrolJobs(const std::string& text) {
     SlurmTaskState st;
     st.state = kv["JobState"];
     if (auto e = kv.find("ExitCode"); e != kv.end()) st.exit_code = std::atoi(e->second.c_str());
-    const std::string ids = kv.count("ArrayTaskId") ? kv["ArrayTaskId"] : "0";
-    // "3", or for the pending remainder "0-3", "1,3", "0-7%2".
-    std::istringstream parts(ids.substr(0, ids.find('%')));
-    for (std::string part; std::getline(parts, part, ',');) {
-      const auto dash = part.find('-');
-      const int lo = std::atoi(part.c_str());
-      const int hi = dash == std::string::npos ? lo : std::atoi(part.c_str() + dash + 1);
-      for (int i = lo; i <= hi && i - lo < 100000; ++i) tasks[i] = st;
+    // A job that is not an array (the geometry job) is index 0.
+    addTaskIndices(kv.count("ArrayTaskId") ? kv["ArrayTaskId"] : "0", st, tasks);
+  }
+  return tasks;
+}
+
+std::map<int, SlurmTaskState> parseSacctJobs(const std::string& text) {
+  std::map<int, SlurmTaskState> tasks;
+  std::istringstream lines(text);
+  for (std::string line; std::getline(lines, line);) {
+    // "123_4|COMPLETED|0:0", "123|FAILED|1:0", "123_[5-7]|PENDING|0:0";
+    // a state may read "CANCELLED by 0".
+    std::istringstream f(line);
+    std::string jid, state, exit;
+    if (!std::getline(f, jid, '|') || !std::getline(f, state, '|')) continue;
+    std::getline(f, exit, '|');
+    jid = trimmed(jid);
+    if (jid.empty() || jid.find('.') != std::string::npos) continue;  // a job step (123_4.batch)
+    SlurmTaskState st;
+    st.state = state.substr(0, state.find(' '));
+    st.exit_code = std::atoi(exit.c_str());
+    const auto us = jid.find('_');
+    if (us == std::string::npos) {
+      tasks[0] = st;
+      continue;
     }
+    std::string ids = jid.substr(us + 1);
+    if (!ids.empty() && ids.front() == '[') ids = ids.substr(1, ids.find(']') - 1);
+    addTaskIndices(ids, st, tasks);
   }
   return tasks;
 }
@@ -236,7 +276,10 @@ json SlurmRunner::counters() const {
             {"reconstructions_skipped", skipped_},
             {"slurm_jobs_submitted", jobs_submitted_},
             {"slurm_retries", retries_},
-            {"slurm_takes_resumed", resumed_}};
+            {"slurm_takes_resumed", resumed_},
+            {"slurm_geometry_jobs", geometry_jobs_},
+            {"slurm_geometry_failed", geometry_failed_},
+            {"slurm_takes_already_followed", duplicates_}};
   if (probed_) c["slurm_storage_shared"] = !storage_problem_.has_value();
   return c;
 }
@@ -311,11 +354,18 @@ void SlurmRunner::resumeTakes() {
     t.job_id = qc.value("job_id", std::string());
     t.indices = qc.value("indices", std::vector<int>{});
     t.started_unix = qc.value("submitted_unix", unixNow());
+    t.geometry_phase = qc.value("phase", "maps") == "geometry";
+    t.maps_seconds = qc.value("maps_seconds", 0.0);
+    t.geometry_job_id = qc.value("geometry_job_id", std::string());
+    t.geometry_job_ids = qc.value("geometry_job_ids", std::vector<std::string>{});
+    t.geometry_attempts = qc.value("geometry_attempts", 0);
+    t.geometry_submitted_unix = qc.value("geometry_submitted_unix", 0.0);
     found.push_back(std::move(t));
   }
   for (auto& t : found) {
-    spdlog::info("[{}] slurm: following job {} again (from take.json)", t.take_id,
-                 t.job_id.empty() ? "(none yet)" : t.job_id);
+    const std::string& job = t.geometry_phase ? t.geometry_job_id : t.job_id;
+    spdlog::info("[{}] slurm: following {}job {} again (from take.json)", t.take_id,
+                 t.geometry_phase ? "the geometry " : "", job.empty() ? "(none yet)" : job);
     std::lock_guard<std::mutex> g(mutex_);
     ++resumed_;
     incoming_.push_front(std::move(t));
@@ -327,7 +377,23 @@ void SlurmRunner::recordPending(const Take& t) {
   record_qc_(t.take_id, t.dir,
              {{"state", "pending"}, {"runner", "slurm"}, {"cameras", t.cameras}, {"attempts", t.attempts},
               {"done", t.done}, {"job_ids", t.job_ids}, {"job_id", t.job_id}, {"indices", t.indices},
-              {"submitted_unix", t.started_unix}});
+              {"submitted_unix", t.started_unix}, {"phase", t.geometry_phase ? "geometry" : "maps"},
+              {"maps_seconds", t.maps_seconds}, {"geometry_job_id", t.geometry_job_id},
+              {"geometry_job_ids", t.geometry_job_ids}, {"geometry_attempts", t.geometry_attempts},
+              {"geometry_submitted_unix", t.geometry_submitted_unix}});
+}
+
+std::vector<std::string> SlurmRunner::sbatchArgs(const Take& t, const std::string& job_name,
+                                                 const std::string& output) const {
+  std::vector<std::string> argv = {tool("sbatch"), "--parsable", "--job-name=" + job_name, "--output=" + output,
+                                   "--chdir=" + t.dir.string(), "--ntasks=1",
+                                   "--cpus-per-task=" + std::to_string(options_.cpus_per_task),
+                                   "--time=" + options_.time_limit};
+  if (!options_.partition.empty()) argv.push_back("--partition=" + options_.partition);
+  if (!options_.account.empty()) argv.push_back("--account=" + options_.account);
+  if (!options_.mem.empty()) argv.push_back("--mem=" + options_.mem);
+  for (const auto& a : options_.extra_args) argv.push_back(a);
+  return argv;
 }
 
 void SlurmRunner::submitTake(Take& t, const std::vector<int>& indices) {
@@ -344,15 +410,9 @@ void SlurmRunner::submitTake(Take& t, const std::vector<int>& indices) {
                              " --camera \"$1\" --threads " + std::to_string(options_.cpus_per_task) + flags;
   std::string array;
   for (int i : indices) array += (array.empty() ? "" : ",") + std::to_string(i);
-  std::vector<std::string> argv = {tool("sbatch"), "--parsable", "--array=" + array,
-                                   "--job-name=polarig-recon-" + t.take_id,
-                                   "--output=" + (logs / "%A_%a.log").string(), "--chdir=" + t.dir.string(),
-                                   "--ntasks=1", "--cpus-per-task=" + std::to_string(options_.cpus_per_task),
-                                   "--time=" + options_.time_limit};
-  if (!options_.partition.empty()) argv.push_back("--partition=" + options_.partition);
-  if (!options_.account.empty()) argv.push_back("--account=" + options_.account);
-  if (!options_.mem.empty()) argv.push_back("--mem=" + options_.mem);
-  for (const auto& a : options_.extra_args) argv.push_back(a);
+  std::vector<std::string> argv =
+      sbatchArgs(t, "polarig-recon-" + t.take_id, (logs / "%A_%a.log").string());
+  argv.insert(argv.begin() + 2, "--array=" + array);
   argv.push_back("--wrap=" + script);
   CommandResult r = runCommand(argv, std::chrono::seconds(60), &cancel_);
   if (cancel_) {  // shutdown: the next polarigd submits it (qc stays pending)
@@ -360,14 +420,14 @@ void SlurmRunner::submitTake(Take& t, const std::vector<int>& indices) {
     recordPending(t);
     return;
   }
-  // --parsable: "JOBID" or "JOBID;CLUSTER".
-  const std::string id = trimmed(r.out.substr(0, r.out.find(';')));
-  if (r.exit_code != 0 || id.empty() || id.find_first_not_of("0123456789") != std::string::npos) {
+  const std::optional<std::string> submitted = submittedJobId(r);
+  if (!submitted) {
     t.job_id.clear();
     fail(t, "submit_failed",
          "sbatch failed" + std::string(r.timed_out ? " (no answer in 60 s)" : "") + ": " + trimmed(r.err + r.out));
     return;
   }
+  const std::string& id = *submitted;
   t.job_id = id;
   t.indices = indices;
   t.job_ids.push_back(id);
@@ -389,23 +449,8 @@ std::optional<std::map<int, SlurmTaskState>> SlurmRunner::jobStates(const std::s
   // Gone from slurmctld's memory (MinJobAge): ask the accounting database.
   CommandResult a = runCommand({tool("sacct"), "-n", "-P", "-X", "-j", job_id, "-o", "JobID,State,ExitCode"},
                                std::chrono::seconds(30), &cancel_);
-  if (a.exit_code == 0 && !trimmed(a.out).empty()) {
-    std::map<int, SlurmTaskState> tasks;
-    std::istringstream lines(a.out);
-    for (std::string line; std::getline(lines, line);) {
-      // "123_4|COMPLETED|0:0"; a state may read "CANCELLED by 0".
-      std::istringstream f(line);
-      std::string jid, state, exit;
-      std::getline(f, jid, '|');
-      std::getline(f, state, '|');
-      std::getline(f, exit, '|');
-      const auto us = jid.find('_');
-      if (us == std::string::npos) continue;
-      SlurmTaskState st;
-      st.state = state.substr(0, state.find(' '));
-      st.exit_code = std::atoi(exit.c_str());
-      tasks[std::atoi(jid.c_str() + us + 1)] = st;
-    }
+  if (a.exit_code == 0) {
+    auto tasks = parseSacctJobs(a.out);
     if (!tasks.empty()) return tasks;
   }
   return std::nullopt;
@@ -415,23 +460,82 @@ std::string SlurmRunner::logTail(const Take& t, const std::string& job_id, int i
   return lastLines(t.dir / "recon-jobs" / (job_id + "_" + std::to_string(index) + ".log"), 10);
 }
 
+namespace {
+
+// The maps' outcome from each camera's recon.json, shaped like the local
+// runner's (reconstructTake's outputs and metrics); false with `problem`
+// when a camera's recon.json is unreadable.
+bool readMaps(const fs::path& take_dir, const std::vector<std::string>& cameras, json& outputs, json& metrics,
+              std::string& problem) {
+  metrics = {{"cameras", json::object()}, {"retake_advised", false}, {"reasons", json::array()},
+             {"motion_score", nullptr}};
+  outputs = json::object();
+  for (const auto& cam : cameras) {
+    const fs::path dir = take_dir / "recon" / cam;
+    auto info = readJsonFile(dir / "recon.json");
+    if (!info || !info->is_object()) {
+      problem = (dir / "recon.json").string() + " is unreadable";
+      return false;
+    }
+    const json m = info->value("metrics", json::object());
+    metrics["cameras"][cam] = m;
+    if (m.value("retake_advised", false)) {
+      metrics["retake_advised"] = true;
+      const json reasons = m.value("reasons", json::array());
+      for (const auto& r : reasons) metrics["reasons"].push_back(cam + ": " + r.get<std::string>());
+    }
+    if (m.contains("motion") && m["motion"].contains("score") && m["motion"]["score"].is_number()) {
+      const double s = m["motion"]["score"].get<double>();
+      if (metrics["motion_score"].is_null() || s > metrics["motion_score"].get<double>()) metrics["motion_score"] = s;
+    }
+    json out = {{"dir", dir.string()}};
+    const json files = info->value("outputs", json::object());
+    for (const auto& [key, name] : files.items())
+      if (name.is_string()) out[key] = (dir / name.get<std::string>()).string();
+    outputs[cam] = out;
+  }
+  return true;
+}
+
+// Why a geometry job failed, in polarig's own words when its log has them
+// ("polarig: reconstruct: geometry: <why>"), else the scheduler's.
+std::string geometryFailure(const std::string& log_tail, const std::string& job_id, const SlurmTaskState& st) {
+  std::string why;
+  std::istringstream lines(log_tail);
+  for (std::string line; std::getline(lines, line);) {
+    for (const char* prefix : {"polarig: reconstruct: geometry: ", "polarig: reconstruct: "})
+      if (line.rfind(prefix, 0) == 0) {
+        why = line.substr(std::strlen(prefix));
+        break;
+      }
+  }
+  const std::string where = "geometry job " + job_id + " " + st.state + ", exit " + std::to_string(st.exit_code);
+  return why.empty() ? where : why + " (" + where + ")";
+}
+
+}  // namespace
+
 void SlurmRunner::poll(Take& t, bool& finished) {
   finished = false;
   std::error_code ec;
   if (!fs::exists(t.dir / "take.json", ec)) {
     // Deleted: nobody wants these maps any more.
-    if (!t.job_id.empty()) runCommand({tool("scancel"), t.job_id}, std::chrono::seconds(30));
-    spdlog::warn("[{}] slurm: the take was deleted; job {} cancelled", t.take_id, t.job_id);
+    const std::string& job = t.geometry_phase ? t.geometry_job_id : t.job_id;
+    if (!job.empty()) runCommand({tool("scancel"), job}, std::chrono::seconds(30));
+    spdlog::warn("[{}] slurm: the take was deleted; job {} cancelled", t.take_id, job);
     {
       std::lock_guard<std::mutex> g(mutex_);
       ++skipped_;
     }
+    json ids = t.job_ids;
+    for (const auto& j : t.geometry_job_ids) ids.push_back(j);
     publish_("reconstruction.failed", {{"take_id", t.take_id}, {"path", t.dir.string()}, {"reason", "take_deleted"},
-                                       {"runner", "slurm"}, {"job_ids", t.job_ids},
+                                       {"runner", "slurm"}, {"job_ids", ids},
                                        {"message", "the take was deleted; its Slurm jobs were cancelled"}});
     finished = true;
     return;
   }
+  if (t.geometry_phase) return pollGeometry(t, finished);
   if (t.job_id.empty()) {  // resumed before its first submission
     std::vector<int> all;
     for (std::size_t i = 0; i < t.cameras.size(); ++i) all.push_back(static_cast<int>(i));
@@ -465,11 +569,7 @@ void SlurmRunner::poll(Take& t, bool& finished) {
                   std::to_string(st->exit_code) + ")\n" + logTail(t, t.job_id, i);
     }
   }
-  if (failed.empty()) {
-    finish(t);
-    finished = true;
-    return;
-  }
+  if (failed.empty()) return mapsDone(t, finished);
   std::vector<int> again;
   for (int i : failed)
     if (t.attempts[t.cameras[static_cast<std::size_t>(i)]] <= options_.max_retries) again.push_back(i);
@@ -490,49 +590,152 @@ void SlurmRunner::poll(Take& t, bool& finished) {
   finished = true;
 }
 
-void SlurmRunner::finish(Take& t) {
-  // The take's outcome from each camera's recon.json, shaped like the local
-  // runner's (reconstructTake's metrics and outputs).
-  json metrics = {{"cameras", json::object()}, {"retake_advised", false}, {"reasons", json::array()},
-                  {"motion_score", nullptr}};
-  json outputs = json::object();
-  for (const auto& cam : t.cameras) {
-    const fs::path dir = t.dir / "recon" / cam;
-    auto info = readJsonFile(dir / "recon.json");
-    if (!info) {
-      fail(t, "job_failed", "job " + t.job_id + " ended but " + (dir / "recon.json").string() + " is unreadable");
-      return;
-    }
-    const json m = info->value("metrics", json::object());
-    metrics["cameras"][cam] = m;
-    if (m.value("retake_advised", false)) {
-      metrics["retake_advised"] = true;
-      const json reasons = m.value("reasons", json::array());
-      for (const auto& r : reasons) metrics["reasons"].push_back(cam + ": " + r.get<std::string>());
-    }
-    if (m.contains("motion") && m["motion"].contains("score") && m["motion"]["score"].is_number()) {
-      const double s = m["motion"]["score"].get<double>();
-      if (metrics["motion_score"].is_null() || s > metrics["motion_score"].get<double>()) metrics["motion_score"] = s;
-    }
-    json out = {{"dir", dir.string()}};
-    const json files = info->value("outputs", json::object());
-    for (const auto& [key, name] : files.items())
-      if (name.is_string()) out[key] = (dir / name.get<std::string>()).string();
-    outputs[cam] = out;
+void SlurmRunner::mapsDone(Take& t, bool& finished) {
+  finished = true;
+  t.maps_seconds = unixNow() - t.started_unix;
+  json outputs, metrics;
+  std::string problem;
+  if (!readMaps(t.dir, t.cameras, outputs, metrics, problem))
+    return fail(t, "job_failed", "job " + t.job_id + " ended but " + problem);
+  // Geometry as the local runner decides it: two calibrated cameras in
+  // take.json (SESSION_FORMAT.md 1.1). Submitted now rather than with
+  // --dependency at the start, since a retried camera is a new array job.
+  auto skip = geometry::geometrySkipReason(t.dir);
+  if (!skip) return finish(t, {{"error", skip.error().message}, {"reason", skip.error().reason}});
+  if (skip.value()) return finish(t, {{"skipped", *skip.value()}});
+  t.geometry_phase = true;
+  if (auto err = submitGeometry(t)) return finish(t, {{"error", *err}, {"reason", "submit_failed"}});
+  finished = t.geometry_job_id.empty();  // only when shutdown cut the submission short
+}
+
+std::optional<std::string> SlurmRunner::submitGeometry(Take& t) {
+  const fs::path logs = t.dir / "recon-jobs";
+  std::error_code ec;
+  fs::create_directories(logs, ec);
+  // Its standard output is polarig's --json result (the geometry's outputs,
+  // metrics and seconds), one file per job beside its log.
+  const std::string script = "exec " + shellQuote(options_.polarig_command) + " --json reconstruct " +
+                             shellQuote(t.dir.string()) + " --geometry-only --threads " +
+                             std::to_string(options_.cpus_per_task) + " >" + shellQuote(logs.string() + "/") +
+                             "\"$SLURM_JOB_ID\"_geometry.json";
+  std::vector<std::string> argv =
+      sbatchArgs(t, "polarig-geometry-" + t.take_id, (logs / "%j_geometry.log").string());
+  argv.push_back("--wrap=" + script);
+  const double submitted_unix = unixNow();
+  CommandResult r = runCommand(argv, std::chrono::seconds(60), &cancel_);
+  if (cancel_) {  // shutdown: the next polarigd submits it (qc stays pending)
+    t.geometry_job_id.clear();
+    recordPending(t);
+    return std::nullopt;
   }
-  const double seconds = unixNow() - t.started_unix;
+  const std::optional<std::string> id = submittedJobId(r);
+  if (!id) {
+    t.geometry_job_id.clear();
+    return "sbatch failed for the geometry job" + std::string(r.timed_out ? " (no answer in 60 s)" : "") + ": " +
+           trimmed(r.err + r.out);
+  }
+  t.geometry_job_id = *id;
+  t.geometry_job_ids.push_back(*id);
+  t.geometry_submitted_unix = submitted_unix;
+  ++t.geometry_attempts;
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    ++jobs_submitted_;
+    ++geometry_jobs_;
+  }
+  spdlog::info("[{}] slurm: geometry job {} submitted (attempt {})", t.take_id, *id, t.geometry_attempts);
+  recordPending(t);
+  return std::nullopt;
+}
+
+void SlurmRunner::pollGeometry(Take& t, bool& finished) {
+  finished = false;
+  auto resubmit = [&] {
+    if (auto err = submitGeometry(t)) {
+      finish(t, {{"error", *err}, {"reason", "submit_failed"}});
+      finished = true;
+    } else {
+      finished = t.geometry_job_id.empty();
+    }
+  };
+  if (t.geometry_job_id.empty()) return resubmit();  // resumed before its submission
+  auto states = jobStates(t.geometry_job_id);
+  if (cancel_) return;  // shutdown cut the query short: decide nothing
+  const std::string job = t.geometry_job_id;
+  const fs::path result_file = t.dir / "recon-jobs" / (job + "_geometry.json");
+  auto geometryOf = [&]() -> json {
+    auto r = readJsonFile(result_file);
+    json g = r && r->is_object() ? r->value("geometry", json()) : json();
+    return g.is_object() && g.contains("outputs") && g.contains("metrics") ? g : json();
+  };
+  std::optional<SlurmTaskState> st;
+  if (states && states->count(0)) st = states->at(0);
+  // Forgotten by the scheduler: the job's result file says whether it made
+  // the geometry (polarig writes it only on success).
+  if (!st) st = geometryOf().is_null() ? SlurmTaskState{"FAILED", 1} : SlurmTaskState{"COMPLETED", 0};
+  if (!st->terminal()) return;  // still queued or running
+  if (st->succeeded()) {
+    const json g = geometryOf();
+    if (g.is_null()) {
+      finish(t, {{"error", "geometry job " + job + " ended but its result " + result_file.string() + " is unreadable"},
+                 {"reason", "job_failed"}});
+    } else {
+      spdlog::info("[{}] slurm: geometry job {} done ({:.2f} s)", t.take_id, job, g.value("seconds", 0.0));
+      finish(t, {{"outputs", g["outputs"]}, {"metrics", g["metrics"]}, {"seconds", g.value("seconds", json())}});
+    }
+    finished = true;
+    return;
+  }
+  const std::string tail = lastLines(t.dir / "recon-jobs" / (job + "_geometry.log"), 10);
+  if (t.geometry_attempts <= options_.max_retries) {
+    spdlog::warn("[{}] slurm: geometry job {} failed ({}, exit {}); resubmitting:\n{}", t.take_id, job, st->state,
+                 st->exit_code, tail);
+    {
+      std::lock_guard<std::mutex> g(mutex_);
+      ++retries_;
+    }
+    return resubmit();
+  }
+  // For good. The maps stay done, as with the local runner: the event's
+  // "geometry" says why.
+  const std::string why = geometryFailure(tail, job, *st);
+  spdlog::error("[{}] slurm: geometry failed after {} attempt(s): {}", t.take_id, t.geometry_attempts, why);
+  {
+    std::lock_guard<std::mutex> g(mutex_);
+    ++geometry_failed_;
+  }
+  finish(t, {{"error", why}, {"reason", "job_failed"}, {"job_id", job}, {"state", st->state},
+             {"exit_code", st->exit_code}, {"log", tail}});
+  finished = true;
+}
+
+void SlurmRunner::finish(Take& t, const json& geometry) {
+  json outputs, metrics;
+  std::string problem;
+  if (!readMaps(t.dir, t.cameras, outputs, metrics, problem))
+    return fail(t, "job_failed", "job " + t.job_id + " ended but " + problem);
+  // "seconds": the maps, from the first submission to the last camera done;
+  // the geometry's own is in "geometry".
+  const double seconds = t.maps_seconds;
   json qc = qcFromMetrics(metrics, seconds);
   qc["runner"] = "slurm";
   qc["job_ids"] = t.job_ids;
+  if (!t.geometry_job_ids.empty()) qc["geometry_job_ids"] = t.geometry_job_ids;
   if (record_qc_) record_qc_(t.take_id, t.dir, qc);
   {
     std::lock_guard<std::mutex> g(mutex_);
     ++completed_;
   }
-  spdlog::info("[{}] reconstructed on the cluster in {:.1f} s (jobs {})", t.take_id, seconds, json(t.job_ids).dump());
-  publish_("reconstruction.completed", {{"take_id", t.take_id}, {"path", t.dir.string()}, {"outputs", outputs},
-                                        {"metrics", metrics}, {"seconds", seconds}, {"runner", "slurm"},
-                                        {"job_ids", t.job_ids}});
+  spdlog::info("[{}] reconstructed on the cluster in {:.1f} s (jobs {}){}", t.take_id, seconds,
+               json(t.job_ids).dump(),
+               geometry.contains("outputs") ? ", geometry job " + t.geometry_job_id
+               : geometry.contains("skipped") ? ", no geometry: " + geometry.value("skipped", "")
+                                              : ", geometry failed: " + geometry.value("error", ""));
+  json event = {{"take_id", t.take_id}, {"path", t.dir.string()}, {"outputs", outputs},
+                {"metrics", metrics},   {"seconds", seconds},       {"runner", "slurm"},
+                {"job_ids", t.job_ids}, {"geometry", geometry}};
+  if (!t.geometry_job_ids.empty()) event["geometry_job_ids"] = t.geometry_job_ids;
+  publish_("reconstruction.completed", event);
 }
 
 void SlurmRunner::fail(Take& t, const std::string& reason, const std::string& message, const json& extra) {
@@ -561,6 +764,17 @@ void SlurmRunner::run() {
     while (!incoming_.empty() && !stopping_) {
       Take t = std::move(incoming_.front());
       incoming_.pop_front();
+      // Already followed (a restart both resumes a pending take from its qc
+      // and is handed it again as awaiting qc; or it was submitted twice):
+      // its jobs in flight give the one outcome.
+      if (std::any_of(following.begin(), following.end(), [&](const Take& f) {
+            std::error_code ec;
+            return f.dir == t.dir || fs::equivalent(f.dir, t.dir, ec);
+          })) {
+        ++duplicates_;
+        spdlog::info("[{}] slurm: already following this take's jobs; not submitted again", t.take_id);
+        continue;
+      }
       const std::optional<std::string> problem = storage_problem_;
       ++following_;
       lock.unlock();

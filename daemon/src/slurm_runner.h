@@ -1,6 +1,8 @@
 // The `slurm` reconstruction runner: each complete take becomes one Slurm job
 // array, one task per camera running `polarig reconstruct TAKE --camera ID`
-// on a cluster node (docs/deploy.md "Reconstruction on a Slurm cluster").
+// on a cluster node, then, when every camera succeeded and the take has
+// geometry to make, one job running `polarig reconstruct TAKE --geometry-only`
+// (docs/deploy.md "Reconstruction on a Slurm cluster").
 //
 // - Submission (sbatch, with the config's partition, account, time limit,
 //   cpus, memory and extra arguments) and following (scontrol show job, which
@@ -9,7 +11,9 @@
 //   runner's own, so submit() never blocks on the scheduler.
 // - A camera task that fails is resubmitted (only the failed cameras, as a new
 //   array) up to max_retries times; then the take's qc says "failed" with the
-//   job ids and the last lines of each failed task's log.
+//   job ids and the last lines of each failed task's log. The geometry job is
+//   retried the same way; when it fails for good the maps stay done and the
+//   event's "geometry" says why, as with the local runner.
 // - The take's qc in take.json says what is in flight ({state: "pending",
 //   runner: "slurm", jobs, attempts, ...}); a polarigd restarted finds those
 //   takes again under the storage root and keeps following their jobs.
@@ -59,6 +63,10 @@ struct SlurmTaskState {
 // `scontrol show job -o` output of one array job: task index -> state. A
 // pending array not yet split ("ArrayTaskId=0-3") gives every index PENDING.
 std::map<int, SlurmTaskState> parseScontrolJobs(const std::string& text);
+// `sacct -n -P -X -j JOB -o JobID,State,ExitCode` output: task index -> state;
+// a job that is not an array ("123|COMPLETED|0:0") is index 0, a pending
+// array remainder ("123_[0-3]") gives each index.
+std::map<int, SlurmTaskState> parseSacctJobs(const std::string& text);
 
 // The `polarig reconstruct` options that make a task's maps those polarigd's
 // own worker would make under `cfg` (the normal filters it sets).
@@ -93,6 +101,13 @@ class SlurmRunner final : public ReconstructionRunner {
     std::string job_id;                    // the array in flight
     std::vector<int> indices;              // its task indices (into cameras)
     double started_unix = 0;               // first submission, for "seconds"
+    // After every camera succeeded: the geometry job (docs/deploy.md).
+    bool geometry_phase = false;
+    double maps_seconds = 0;                  // first submission to the last camera done
+    std::string geometry_job_id;              // in flight
+    std::vector<std::string> geometry_job_ids;
+    int geometry_attempts = 0;
+    double geometry_submitted_unix = 0;       // the job in flight, for the files' verdict
   };
 
   void run();
@@ -100,10 +115,18 @@ class SlurmRunner final : public ReconstructionRunner {
   void resumeTakes();
   void submitTake(Take& t, const std::vector<int>& indices);
   void poll(Take& t, bool& finished);
-  void finish(Take& t);
+  // Every camera's task succeeded: the geometry job, or the end of the take.
+  void mapsDone(Take& t, bool& finished);
+  // nullopt: submitted (or cut short by shutdown); else why sbatch failed.
+  std::optional<std::string> submitGeometry(Take& t);
+  void pollGeometry(Take& t, bool& finished);
+  // The take's maps are complete; `geometry` is the event's member.
+  void finish(Take& t, const nlohmann::json& geometry);
   void fail(Take& t, const std::string& reason, const std::string& message, const nlohmann::json& extra = {});
   void recordPending(const Take& t);
   std::string tool(const std::string& name) const;
+  // sbatch and the options every job of a take shares, then `extra`.
+  std::vector<std::string> sbatchArgs(const Take& t, const std::string& job_name, const std::string& output) const;
   std::optional<std::map<int, SlurmTaskState>> jobStates(const std::string& job_id);
   std::string logTail(const Take& t, const std::string& job_id, int index) const;
 
@@ -123,6 +146,7 @@ class SlurmRunner final : public ReconstructionRunner {
   std::optional<std::string> storage_problem_;
   bool probed_ = false;
   std::uint64_t completed_ = 0, failed_ = 0, skipped_ = 0, retries_ = 0, jobs_submitted_ = 0, resumed_ = 0;
+  std::uint64_t geometry_jobs_ = 0, geometry_failed_ = 0, duplicates_ = 0;
   std::size_t following_ = 0;
   std::thread thread_;
 };
