@@ -26,3 +26,8 @@ add_executable(geometry_bench geometry_bench.cpp)
 target_link_libraries(geometry_bench PRIVATE polarig_geometry polarig_config polarig_sim opencv_imgcodecs
   opencv_imgproc opencv_calib3d opencv_aruco CLI11::CLI11 polarig_warnings)
 set_target_properties(geometry_bench PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
+
+# Two runs' maps, byte for byte or within a tolerance (bench/slurm_vs_local.sh).
+add_executable(map_diff map_diff.cpp)
+target_link_libraries(map_diff PRIVATE opencv_core opencv_imgcodecs CLI11::CLI11 polarig_warnings)
+set_target_properties(map_diff PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
