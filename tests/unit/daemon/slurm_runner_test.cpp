@@ -110,6 +110,10 @@ class SlurmRunnerFake : public ::testing::Test {
   }
 
   void start() {
+    makeRunner();
+    runner_->start();
+  }
+  void makeRunner() {
     runner_ = std::make_unique<SlurmRunner>(
         options_, root_, std::vector<std::string>{}, 4,
         [this](const std::string& type, json fields) {
@@ -122,7 +126,6 @@ class SlurmRunnerFake : public ::testing::Test {
           std::lock_guard<std::mutex> g(mutex_);
           qc_ = qc;
         });
-    runner_->start();
   }
   json waitEvent() {
     std::unique_lock<std::mutex> lock(mutex_);
@@ -273,8 +276,11 @@ TEST_F(SlurmRunnerFake, ARestartFollowsTheGeometryJobAgain) {
   atomicWrite(take_ / "recon-jobs" / "901_geometry.json",
               json{{"geometry", {{"outputs", json::object()}, {"metrics", json::object()}, {"seconds", 2.0}}}}.dump());
   // 901 is forgotten by slurmctld and sacct: its result file decides.
-  start();
-  runner_->submit("001-neutral", take_);  // as polarigd does with a take whose qc is pending
+  // Handed in as polarigd does with a take whose qc is pending (before the
+  // runner has resumed it, as there, where the probe job comes first).
+  makeRunner();
+  runner_->submit("001-neutral", take_);
+  runner_->start();
   const json e = waitEvent();
   ASSERT_EQ(e.value("type", ""), "reconstruction.completed") << e.dump();
   EXPECT_EQ(e["geometry"].value("seconds", 0.0), 2.0);
