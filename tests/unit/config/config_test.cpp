@@ -132,5 +132,39 @@ TEST(ConfigStorage, BadModesAndGroupsNameTheField) {
             std::string::npos);
 }
 
+TEST(ConfigServer, ListenAddressesAndTheTokensFile) {
+  const json leds = {{"layout", "fibonacci"}, {"count", 156}};
+  json j = rigJson(leds);
+  j["server"] = {{"tcp", "7610"}, {"http", "[::1]:7611"}, {"console_dir", "console"}, {"login_timeout_s", 2.5},
+                 {"max_connections", 8}};
+  j["auth"] = {{"tokens_file", "tokens"}};
+  const RigConfig cfg = parse(j);
+  ASSERT_TRUE(cfg.server.tcp && cfg.server.http);
+  EXPECT_EQ(cfg.server.tcp->host, "127.0.0.1");  // a bare port stays on this machine
+  EXPECT_EQ(cfg.server.tcp->port, 7610);
+  EXPECT_EQ(cfg.server.tcp->field, "server.tcp");
+  EXPECT_EQ(cfg.server.http->host, "::1");
+  EXPECT_EQ(cfg.server.http->port, 7611);
+  EXPECT_EQ(cfg.server.console_dir, "/etc/polarig/console");
+  EXPECT_EQ(cfg.auth.tokens_file, "/etc/polarig/tokens");
+  EXPECT_DOUBLE_EQ(cfg.server.login_timeout_s, 2.5);
+  EXPECT_EQ(cfg.server.max_connections, 8u);
+  EXPECT_FALSE(parse(rigJson(leds)).server.tcp) << "off by default";
+
+  EXPECT_EQ(parseListenAddress(":7611", "f", "server.http").host, "0.0.0.0");  // every interface, said explicitly
+  EXPECT_EQ(parseListenAddress("localhost:1", "f", "server.http").host, "127.0.0.1");
+  EXPECT_EQ(parseListenAddress("10.0.0.5:0", "f", "server.http").port, 0);
+  for (const char* bad : {"example.org:80", "127.0.0.1", "127.0.0.1:", "127.0.0.1:99999", "127.0.0.1:80x", "::1:80",
+                          "[::1]", "[nonsense]:80", "1.2.3:80"}) {
+    json b = rigJson(leds);
+    b["server"] = {{"http", bad}};
+    const std::string e = errorOf(b);
+    EXPECT_NE(e.find("/etc/polarig/rig.json: server.http:"), std::string::npos) << bad << ": " << e;
+  }
+  json unknown = rigJson(leds);
+  unknown["auth"] = {{"token_file", "x"}};
+  EXPECT_NE(errorOf(unknown).find("auth.token_file: is not a known field"), std::string::npos);
+}
+
 }  // namespace
 }  // namespace polarig::config
