@@ -15,7 +15,7 @@
 // plan's, from take.json), rig.status latency under load, and the daemon's
 // RSS before and after.
 //
-//   build/release/bin/load_bench [--takes N] [--ws-viewers N] [--daemon PATH] [--dir DIR]
+//   build/release/bin/load_bench [--takes N] [--ws-viewers N [--viewer-previews false]] [--daemon PATH] [--dir DIR]
 //
 // Loopback only: a Unix socket (and with --ws-viewers a 127.0.0.1 HTTP port)
 // in a temporary directory.
@@ -288,8 +288,8 @@ int httpGetStatus(int port, const std::string& target, std::size_t& body_bytes) 
 // that shot.completed names.
 class Viewers {
  public:
-  Viewers(int n, int http_port, std::string token, fs::path storage_root)
-      : port_(http_port), token_(std::move(token)), root_(std::move(storage_root)) {
+  Viewers(int n, int http_port, std::string token, fs::path storage_root, bool previews)
+      : port_(http_port), token_(std::move(token)), root_(std::move(storage_root)), previews_on_(previews) {
     for (int i = 0; i < n; ++i) {
       auto c = std::make_unique<polarig::cli::Client>();
       polarig::cli::Endpoint e;
@@ -331,7 +331,7 @@ class Viewers {
         return;
       }
       ++events_;
-      if (e.params.value("type", "") != "shot.completed") continue;
+      if (!previews_on_ || e.params.value("type", "") != "shot.completed") continue;
       for (const json& f : e.params.value("frames", json::array())) {
         const fs::path rel = fs::path(f.value("file", "")).lexically_relative(root_);
         const auto t = Clock::now();
@@ -352,6 +352,7 @@ class Viewers {
   int port_;
   std::string token_;
   fs::path root_;
+  bool previews_on_;
   bool ok_ = true;
   std::vector<std::unique_ptr<polarig::cli::Client>> clients_;
   std::vector<std::thread> threads_;
@@ -446,6 +447,9 @@ int main(int argc, char** argv) {
                  "a phase with N WebSocket viewers (polarigd --http), each reading every event and "
                  "fetching every frame's preview")
       ->check(CLI::Range(0, 256));
+  bool fetch_previews = true;
+  app.add_option("--viewer-previews", fetch_previews,
+                 "whether the viewers fetch every frame's preview (true) or only read events (false)");
   app.add_option("--daemon", daemon, "the polarigd to measure");
   app.add_option("--dir", dir, "socket and storage (same disk as a real session)");
   CLI11_PARSE(app, argc, argv);
@@ -520,7 +524,7 @@ int main(int argc, char** argv) {
         return;
       }
       Viewers viewers(ws_viewers, std::stoi(http.substr(http.rfind(':') + 1)), viewer_token,
-                      (*info).value("storage_root", std::string()));
+                      (*info).value("storage_root", std::string()), fetch_previews);
       if (!viewers.ok()) {
         std::fprintf(stderr, "could not connect the %d WebSocket viewers\n", ws_viewers);
         return;
