@@ -9,8 +9,8 @@ echo
 echo "== frame path"
 build/release/bin/frame_path_bench --gib "${GIB:-2}" --rounds "${ROUNDS:-3}"
 echo
-echo "== polarigd under 64 clients"
-build/release/bin/load_bench --takes "${LOAD_TAKES:-10}"
+echo "== polarigd under 64 clients, and with 8 WebSocket viewers (issue 12)"
+build/release/bin/load_bench --takes "${LOAD_TAKES:-10}" --ws-viewers "${LOAD_VIEWERS:-8}"
 echo
 echo "== sim rendering, ellipsoid vs face"
 build/release/bin/sim_render_bench --rounds "${SIM_ROUNDS:-3}" --frames "${SIM_FRAMES:-30}"
