@@ -274,6 +274,9 @@ int main(int argc, char** argv) {
   // Complete takes of an earlier run whose reconstruction never ended
   // (killed meanwhile): reconstructed again, or their qc says why not.
   for (const auto& t : store.takesAwaitingQc()) {
+    // A take whose Slurm jobs were in flight is followed again by the slurm
+    // runner itself (from its qc); submitting it too would run it twice.
+    if (recon && recon->name() == "slurm" && t.qc.value("runner", "") == "slurm") continue;
     if (recon) {
       spdlog::info("[{}] reconstruction of an earlier run never ended; queued again", t.take_id);
       recon->submit(t.take_id, t.dir);
@@ -286,7 +289,7 @@ int main(int argc, char** argv) {
       service.onDeviceState(id, s, why);
     });
   // Lost devices are noticed and reconnected by themselves (not during a take).
-  drivers::LinkSupervisor links(rig.value()->all(), drivers::LinkSupervisorOptions{}, [&seq] { return !seq.busy(); });
+  drivers::LinkSupervisor links(rig.value()->all(), cfg.links, [&seq] { return !seq.busy(); });
   links.start();
   daemon::registerMethods(server, service);
   daemon::registerReconstructionMethods(server, recon.get(), cfg.storage.root);
