@@ -12,6 +12,8 @@
 #include <set>
 #include <sstream>
 
+#include "polarig/geometry/geometry.h"
+
 namespace polarig::cli {
 namespace fs = std::filesystem;
 using nlohmann::json;
@@ -109,10 +111,33 @@ int runReconstructSessions(Context& ctx, const BatchOptions& opt) {
       reconstruction::ReconOptions o = opt.recon;
       auto r = reconstruction::reconstructTake(t->dir, o);
       if (r) {
-        line(*t, true, "done in " + fixed(r->seconds, 2) + " s" +
-                           (r->metrics.value("retake_advised", false) ? ", retake advised" : ""));
-        results.push_back({{"take_id", t->take_id}, {"path", t->dir.string()}, {"state", "done"},
-                           {"seconds", r->seconds}, {"retake_advised", r->metrics.value("retake_advised", false)}});
+        // Geometry after the maps, decided as polarigd's runners decide it
+        // (calibrated takes with two cameras); its failure leaves the maps.
+        json geometry;
+        std::string said;
+        if (auto skip = geometry::geometrySkipReason(t->dir); !skip) {
+          geometry = {{"error", skip.error().message}};
+        } else if (skip.value()) {
+          geometry = {{"skipped", *skip.value()}};
+        } else {
+          geometry::GeometryOptions g;
+          g.threads = o.threads;
+          g.exr_compression = o.exr_compression;
+          if (auto gr = geometry::reconstructGeometry(t->dir, g)) {
+            geometry = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
+            said = ", geometry in " + fixed(gr->seconds, 2) + " s";
+          } else {
+            geometry = {{"error", gr.error().message}, {"reason", gr.error().reason}};
+          }
+        }
+        const bool geometry_failed = geometry.contains("error");
+        if (geometry_failed) said = ", geometry failed: " + geometry.at("error").get<std::string>();
+        line(*t, !geometry_failed,
+             "done in " + fixed(r->seconds, 2) + " s" +
+                 (r->metrics.value("retake_advised", false) ? ", retake advised" : "") + said);
+        results.push_back({{"take_id", t->take_id}, {"path", t->dir.string()},
+                           {"state", geometry_failed ? "geometry_failed" : "done"}, {"seconds", r->seconds},
+                           {"retake_advised", r->metrics.value("retake_advised", false)}, {"geometry", geometry}});
       } else {
         line(*t, false, "failed: " + r.error().message);
         results.push_back({{"take_id", t->take_id}, {"path", t->dir.string()}, {"state", "failed"},

@@ -274,9 +274,6 @@ int main(int argc, char** argv) {
   // Complete takes of an earlier run whose reconstruction never ended
   // (killed meanwhile): reconstructed again, or their qc says why not.
   for (const auto& t : store.takesAwaitingQc()) {
-    // A take whose Slurm jobs were in flight is followed again by the slurm
-    // runner itself (from its qc); submitting it too would run it twice.
-    if (recon && recon->name() == "slurm" && t.qc.value("runner", "") == "slurm") continue;
     if (recon) {
       spdlog::info("[{}] reconstruction of an earlier run never ended; queued again", t.take_id);
       recon->submit(t.take_id, t.dir);

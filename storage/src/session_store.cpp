@@ -447,7 +447,7 @@ struct SessionStore::Impl {
       }
       if (str(take, "status") == "complete" && take.contains("qc") && take["qc"].is_object() &&
           str(take["qc"], "state") == "pending")
-        awaiting_qc.push_back({take_id, take_dir, take["qc"]});
+        awaiting_qc.push_back({take_id, take_dir});
       const std::string status = str(take, "status");
       bool found = false;
       for (auto& e : session["takes"]) {

@@ -119,7 +119,6 @@ class SessionStore {
   struct TakeRef {
     std::string take_id;
     std::filesystem::path dir;
-    nlohmann::json qc;  // the pending qc as found (a runner's own state, e.g. slurm's jobs)
   };
   const std::vector<TakeRef>& takesAwaitingQc() const { return awaiting_qc_; }
   const std::filesystem::path& root() const { return root_; }
