@@ -46,6 +46,14 @@ find_package(Eigen3 3.3 NO_MODULE REQUIRED)
 find_package(OpenEXR 3 CONFIG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 
+# Boost.Asio and Boost.Beast (HTTP/1.1, WebSocket), header-only from Debian's
+# libboost-dev: Beast needs Boost.Asio, so the whole project uses it (the
+# polarig client too: tcp:// and ws://, also in a reconstruction-only build).
+find_package(Boost 1.74 REQUIRED)
+add_library(polarig_asio INTERFACE)
+target_link_libraries(polarig_asio INTERFACE Boost::headers)
+target_compile_definitions(polarig_asio INTERFACE BOOST_ASIO_NO_DEPRECATED)
+
 if(POLARIG_RECONSTRUCTION_ONLY)
   message(STATUS "polarig: reconstruction core and polarig only (POLARIG_RECONSTRUCTION_ONLY)")
   add_subdirectory(common)
@@ -76,13 +84,6 @@ foreach(lib ARAVIS MODBUS GPIOD LIBUSB LIBV4L2)
     message(STATUS "polarig: ${lib} not found (scripts/install-deps.sh installs it)")
   endif()
 endforeach()
-
-# Boost.Asio and Boost.Beast (HTTP/1.1, WebSocket), header-only from Debian's
-# libboost-dev: Beast needs Boost.Asio, so the whole project uses it.
-find_package(Boost 1.74 REQUIRED)
-add_library(polarig_asio INTERFACE)
-target_link_libraries(polarig_asio INTERFACE Boost::headers)
-target_compile_definitions(polarig_asio INTERFACE BOOST_ASIO_NO_DEPRECATED)
 
 # Module libraries; dependencies point one way:
 #   common <- drivers <- sim, sequencer; common <- storage; common <- protocol;
