@@ -1,6 +1,7 @@
 #include "polarig/common/files.h"
 
 #include <fcntl.h>
+#include <stdio.h>  // renameat2
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -137,6 +138,30 @@ bool isValidName(std::string_view name) {
     if (!ok) return false;
   }
   return true;
+}
+
+Status replaceDirectory(const fs::path& tmp, const fs::path& target) {
+  std::error_code ec;
+  if (fs::exists(target, ec)) {
+    if (::renameat2(AT_FDCWD, tmp.c_str(), AT_FDCWD, target.c_str(), RENAME_EXCHANGE) == 0) {
+      fs::remove_all(tmp, ec);  // now holds the old outputs
+      return {};
+    }
+    // No RENAME_EXCHANGE on this file system: move the old one aside first.
+    const fs::path aside = tmp.string() + ".old";
+    if (::rename(target.c_str(), aside.c_str()) != 0)
+      return makeError(ErrorCode::Storage, "io_error", "cannot move aside " + target.string() + ": " + std::strerror(errno));
+    if (::rename(tmp.c_str(), target.c_str()) != 0) {
+      const int err = errno;
+      ::rename(aside.c_str(), target.c_str());
+      return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(err));
+    }
+    fs::remove_all(aside, ec);
+    return {};
+  }
+  if (::rename(tmp.c_str(), target.c_str()) != 0)
+    return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(errno));
+  return {};
 }
 
 }  // namespace polarig

@@ -425,32 +425,6 @@ Result<json> writeCamera(const fs::path& dir, const CameraMaps& maps, const std:
   return files;
 }
 
-// Puts `tmp` in place of `target`: an existing target is exchanged
-// atomically (renameat2 RENAME_EXCHANGE) and the old one removed after.
-Status commitDir(const fs::path& tmp, const fs::path& target) {
-  std::error_code ec;
-  if (fs::exists(target, ec)) {
-    if (::renameat2(AT_FDCWD, tmp.c_str(), AT_FDCWD, target.c_str(), RENAME_EXCHANGE) == 0) {
-      fs::remove_all(tmp, ec);  // now holds the old outputs
-      return {};
-    }
-    // No RENAME_EXCHANGE on this file system: move the old one aside first.
-    const fs::path aside = tmp.string() + ".old";
-    if (::rename(target.c_str(), aside.c_str()) != 0)
-      return makeError(ErrorCode::Storage, "io_error", "cannot move aside " + target.string() + ": " + std::strerror(errno));
-    if (::rename(tmp.c_str(), target.c_str()) != 0) {
-      const int err = errno;
-      ::rename(aside.c_str(), target.c_str());
-      return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(err));
-    }
-    fs::remove_all(aside, ec);
-    return {};
-  }
-  if (::rename(tmp.c_str(), target.c_str()) != 0)
-    return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(errno));
-  return {};
-}
-
 // Removes the temporary directories unless released (error paths).
 class TempDirs {
  public:
@@ -583,7 +557,7 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
   if (auto e = cancelled()) return std::move(*e);
   for (const Staged& s : staged) {
     const fs::path target = recon / s.camera;
-    if (Status st = commitDir(s.tmp, target); !st) return std::move(st).error();
+    if (Status st = replaceDirectory(s.tmp, target); !st) return std::move(st).error();
     json out = {{"dir", target.string()}};
     for (const auto& [key, name] : s.files.items()) out[key] = (target / name.get<std::string>()).string();
     outcome.outputs[s.camera] = out;

@@ -139,30 +139,6 @@ Result<fs::path> makeTempDir(const fs::path& parent, const std::string& name) {
   return fs::path(tmpl);
 }
 
-// `tmp` in place of `target` (an existing one swapped out atomically).
-Status commitDir(const fs::path& tmp, const fs::path& target) {
-  std::error_code ec;
-  if (fs::exists(target, ec)) {
-    if (::renameat2(AT_FDCWD, tmp.c_str(), AT_FDCWD, target.c_str(), RENAME_EXCHANGE) == 0) {
-      fs::remove_all(tmp, ec);
-      return {};
-    }
-    const fs::path aside = tmp.string() + ".old";
-    if (::rename(target.c_str(), aside.c_str()) != 0)
-      return makeError(ErrorCode::Storage, "io_error", "cannot move aside " + target.string() + ": " + std::strerror(errno));
-    if (::rename(tmp.c_str(), target.c_str()) != 0) {
-      const int err = errno;
-      ::rename(aside.c_str(), target.c_str());
-      return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(err));
-    }
-    fs::remove_all(aside, ec);
-    return {};
-  }
-  if (::rename(tmp.c_str(), target.c_str()) != 0)
-    return makeError(ErrorCode::Storage, "io_error", "cannot rename into " + target.string() + ": " + std::strerror(errno));
-  return {};
-}
-
 class TempDirs {
  public:
   ~TempDirs() {
@@ -376,7 +352,7 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
   if (auto e = cancelled()) return std::move(*e);
   for (const Staged& s : staged) {
     const fs::path target = out_root / s.camera;
-    if (Status st = commitDir(s.tmp, target); !st) return std::move(st).error();
+    if (Status st = replaceDirectory(s.tmp, target); !st) return std::move(st).error();
     json out = {{"dir", target.string()}};
     for (const auto& [key, name] : s.files.items()) out[key] = (target / name.get<std::string>()).string();
     outcome.outputs[s.camera] = out;

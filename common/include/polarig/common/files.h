@@ -46,6 +46,11 @@ Status makeDirectories(const std::filesystem::path& dir);
 
 Result<std::string> readFile(const std::filesystem::path& path);
 
+// Puts the finished directory `tmp` in place of `target`: an existing target
+// is swapped out atomically (renameat2 RENAME_EXCHANGE; where the file system
+// lacks it, moved aside first and restored on failure) and then removed.
+Status replaceDirectory(const std::filesystem::path& tmp, const std::filesystem::path& target);
+
 // Subject and expression names (PROTOCOL.md "Names"): 1-64 of [A-Za-z0-9._-],
 // not starting with '.' or '-'.
 bool isValidName(std::string_view name);
