@@ -260,6 +260,7 @@ sequencer::SequencerOptions parseSequencer(Fields& f) {
   o.frame_timeout_ns = msToNs(f.num("frame_timeout_ms", 200.0, 1.0, 60'000.0));
   o.poll_interval_ns = static_cast<TimeNs>(f.num("poll_interval_us", 200.0, 10.0, 100'000.0) * 1e3);
   o.frame_inbox = static_cast<std::size_t>(f.integer("frame_inbox", 64, 4, 100000));
+  o.shots_in_flight = static_cast<std::size_t>(f.integer("shots_in_flight", 2, 1, 64));
   o.light_table = f.boolean("light_table", false);
   o.max_shot_slip_ns = msToNs(f.num("max_shot_slip_ms", 2000.0, 0.0, 3'600'000.0));
   o.max_take_spread_factor = f.num("max_take_spread_factor", 8.0, 0.0, 1000.0);
@@ -611,6 +612,16 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     bool found = false;
     for (const auto& d : rig.devices) found = found || d.kind == kind;
     if (!found) top.fail("devices", "has no " + drivers::toString(kind));
+  }
+  // The take thread holds the frames of every shot in flight plus the one
+  // being matched; the rest of a camera's pool is what storage may lag by.
+  for (std::size_t i = 0; i < rig.devices.size(); ++i) {
+    const drivers::DeviceConfig& d = rig.devices[i];
+    if (d.kind == drivers::DeviceKind::Camera && d.pool_frames < rig.sequencer.shots_in_flight + 2)
+      top.fail(indexed("devices", i) + ".buffer_pool_frames",
+               "camera " + d.id + " has " + std::to_string(d.pool_frames) +
+                   " frame buffers; sequencer.shots_in_flight " + std::to_string(rig.sequencer.shots_in_flight) +
+                   " needs at least " + std::to_string(rig.sequencer.shots_in_flight + 2));
   }
   // A UVC camera has no trigger input: it learns pulse times only from the
   // "v4l2_software" trigger (docs/backends/v4l2.md), so any other trigger

@@ -140,6 +140,7 @@ struct Sequencer::Impl {
   void checkSchedule(Take& t, const InFlight& s);
   enum class Collect { Normal, Brief };
   void collectFront(Take& t, Collect mode);
+  void collectArrived(Take& t);
   void finalize(Take& t, InFlight&& s);
   void shotFailed(Take& t, const Work& w, Error e, bool retryable);
   bool retryable(const Error& e);
@@ -715,6 +716,17 @@ void Sequencer::Impl::collectFront(Take& t, Collect mode) {
   finalize(t, std::move(done));
 }
 
+// Without waiting: hands on the oldest shots whose frames are all here, or
+// that have failed, or whose collection deadline has passed, in shot order.
+void Sequencer::Impl::collectArrived(Take& t) {
+  drain(t);
+  while (!t.inflight.empty() && !t.failure) {
+    const InFlight& s = t.inflight.front();
+    if (!s.error && !s.complete() && clock.now() < s.collect_deadline_ns) break;
+    collectFront(t, Collect::Normal);
+  }
+}
+
 void Sequencer::Impl::finalize(Take& t, InFlight&& s) {
   if (s.discard) return;
   if (s.error) {
@@ -824,9 +836,10 @@ void Sequencer::Impl::runTake(Take& t) {
         t.queue.pop_front();
         const Shoot r = shoot(t, w);
         if (r == Shoot::Stopped) break;
-        // Pipeline of two: collect the previous shot while this one exposes
-        // and the cameras read out.
-        while (t.inflight.size() > 1 && !t.failure) collectFront(t, Collect::Normal);
+        // Earlier shots are collected while this one exposes and the next is
+        // set up; the take waits for frames only beyond the in-flight bound.
+        collectArrived(t);
+        while (t.inflight.size() > options.shots_in_flight && !t.failure) collectFront(t, Collect::Normal);
       } else if (!t.inflight.empty()) {
         collectFront(t, Collect::Normal);
       } else {

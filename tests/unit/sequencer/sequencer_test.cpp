@@ -148,8 +148,10 @@ TEST_F(SequencerTest, LightTableFollowsThePlanAndReadsBackEveryEntry) {
 }
 
 // A controller that misses an advance shows the wrong entry: that shot fails
-// (light_mismatch), is re-shot after re-arming, and the take completes.
-TEST_F(SequencerTest, LightTableMismatchFailsTheShotAndReArms) {
+// (light_mismatch) as soon as its pulse is read back, and is re-shot next.
+// The controller then shows the entry the re-shoot needs (it advanced after
+// the failed pulse), which the read-back confirms, so nothing is re-armed.
+TEST_F(SequencerTest, LightTableMismatchFailsTheShotAndReShootsIt) {
   world_.makeLightSequencing();
   SequencerOptions o;
   o.light_table = true;
@@ -159,10 +161,10 @@ TEST_F(SequencerTest, LightTableMismatchFailsTheShotAndReArms) {
   ASSERT_TRUE(obs_.waitEnded());
   const TakeOutcome out = *obs_.outcome();
   EXPECT_EQ(out.status, TakeStatus::Complete);
-  EXPECT_GE(out.shots_retaken, 1);
+  EXPECT_EQ(out.shots_retaken, 1);
   ASSERT_FALSE(obs_.failed().empty());
   EXPECT_EQ(obs_.failed().front().error.reason, "light_mismatch");
-  EXPECT_GE(world_.tableSelects(), 1);
+  EXPECT_EQ(world_.triggers().size(), 16u);  // one pulse more than the shots
   const auto captured = obs_.captured();
   ASSERT_EQ(captured.size(), 15u);
   for (const auto& c : captured) {
@@ -397,34 +399,88 @@ TEST_F(SequencerTest, DisconnectedBeforeTheTakeFailsBeforeAnyTrigger) {
   EXPECT_TRUE(obs_.captured().empty());
 }
 
-TEST_F(SequencerTest, AfterShotFinishesTheShotInFlightAndEndsInterrupted) {
+TEST_F(SequencerTest, AbortEndsAbortedKeepingCompleteShots) {
   build();
-  obs_.on_captured = [this](const RecordingObserver::Captured&, std::size_t n) {
-    if (n == 3) seq_->requestStop(StopRequest::AfterShot);
+  std::size_t fired_at_stop = 0;
+  obs_.on_captured = [&](const RecordingObserver::Captured&, std::size_t n) {
+    if (n == 3) {
+      fired_at_stop = world_.triggers().size();
+      seq_->requestStop(StopRequest::Abort);
+    }
+  };
+  const TakeOutcome out = runTake();
+  ASSERT_EQ(out.status, TakeStatus::Aborted);
+  // The stub cameras deliver at the pulse: every shot fired had its frames
+  // in hand, so every one is kept, and nothing fires after the abort.
+  EXPECT_EQ(world_.triggers().size(), fired_at_stop);
+  EXPECT_EQ(obs_.captured().size(), world_.triggers().size());
+  EXPECT_GE(obs_.captured().size(), 3u);
+  EXPECT_TRUE(lightIsDark());
+}
+
+// With the default bound every shot fired before the stop is finished and
+// kept, in order, and nothing fires after it.
+TEST_F(SequencerTest, AfterShotFinishesEveryShotInFlightAndEndsInterrupted) {
+  std::size_t fired_at_stop = 0;
+  build();
+  obs_.on_captured = [&](const RecordingObserver::Captured&, std::size_t n) {
+    if (n == 3) {
+      fired_at_stop = world_.triggers().size();
+      seq_->requestStop(StopRequest::AfterShot);
+    }
   };
   const TakeOutcome out = runTake();
   ASSERT_EQ(out.status, TakeStatus::Interrupted);
-  EXPECT_FALSE(out.error);
-  // Shot 3 was in flight when shot 2 was handed over: it is finished, no more.
   const auto shots = obs_.captured();
-  ASSERT_EQ(shots.size(), 4u);
+  ASSERT_GE(shots.size(), 3u);
+  EXPECT_EQ(shots.size(), world_.triggers().size());
+  EXPECT_LE(world_.triggers().size(), fired_at_stop + 1);  // at most the one being fired
+  EXPECT_LE(shots.size(), 3u + SequencerOptions{}.shots_in_flight + 1);
   for (std::size_t k = 0; k < shots.size(); ++k) EXPECT_EQ(shots[k].index, static_cast<int>(k));
-  EXPECT_EQ(world_.triggers().size(), 4u);
   EXPECT_TRUE(obs_.failed().empty());
   EXPECT_TRUE(lightIsDark());
 }
 
-TEST_F(SequencerTest, AbortEndsAbortedKeepingCompleteShots) {
-  build();
-  obs_.on_captured = [this](const RecordingObserver::Captured&, std::size_t n) {
-    if (n == 3) seq_->requestStop(StopRequest::Abort);
-  };
-  const TakeOutcome out = runTake();
-  ASSERT_EQ(out.status, TakeStatus::Aborted);
-  // The shot in flight had its frames in hand already, so it is kept.
-  EXPECT_EQ(obs_.captured().size(), 4u);
-  EXPECT_EQ(world_.triggers().size(), 4u);
-  EXPECT_TRUE(lightIsDark());
+// Frames that reach the host late (here 40 ms after their trigger, over two shot
+// spacings) hold back no trigger while they fit in the in-flight bound; with
+// one shot in flight the same delay stretches the take. Returns the last
+// trigger's offset over the plan's.
+class LateDeliveryTest : public SequencerTest {
+ protected:
+  double lastTriggerOverPlan(std::size_t in_flight) {
+    StubTimings t;
+    t.exposure_ns = 5 * kMillisecond;
+    t.readout_ns = 10 * kMillisecond;
+    t.settle_ns = 1 * kMillisecond;
+    t.switch_ns = 20 * kMillisecond;
+    t.polarizer_timeout_ns = 100 * kMillisecond;
+    t.camera_timeout_ns = 500 * kMillisecond;
+    SequencerOptions o;
+    o.shots_in_flight = in_flight;
+    build(t, o);
+    CameraScript slow;
+    slow.delivery_delay_ns = 40 * kMillisecond;
+    world_.scriptCamera("cam0", slow);
+    world_.scriptCamera("cam1", slow);
+    const TakeOutcome out = runTake();
+    EXPECT_EQ(out.status, TakeStatus::Complete);
+    const auto shots = obs_.captured();
+    EXPECT_EQ(shots.size(), 15u);
+    TimeNs last = 0;
+    for (const auto& c : shots) last = std::max(last, c.trigger_ns - out.started_ns);
+    const double r = static_cast<double>(last) / static_cast<double>(out.plan.shots.back().trigger_offset_ns);
+    std::printf("last trigger / planned with %zu in flight: %.3f\n", in_flight, r);
+    return r;
+  }
+};
+
+TEST_F(LateDeliveryTest, DoesNotHoldTheNextTriggerWithinTheBound) {
+  EXPECT_LT(lastTriggerOverPlan(3), 1.15);
+}
+
+// The counter-case, so the test above cannot pass by the delay not happening.
+TEST_F(LateDeliveryTest, StretchesTheTakeWithOneShotInFlight) {
+  EXPECT_GT(lastTriggerOverPlan(1), 1.2);
 }
 
 TEST_F(SequencerTest, AbortWakesALongPolarizerWait) {

@@ -1,6 +1,8 @@
 #include "stub_rig.h"
 
 #include <chrono>
+#include <deque>
+#include <thread>
 
 namespace polarig::test {
 
@@ -13,6 +15,14 @@ using drivers::DeviceKind;
 
 class StubCamera final : public CameraBackend {
  public:
+  ~StubCamera() override {
+    {
+      std::lock_guard lock(mutex_);
+      stopping_ = true;
+    }
+    delayed_cv_.notify_all();
+    if (delayed_thread_.joinable()) delayed_thread_.join();
+  }
   StubCamera(StubWorld& world, const DeviceConfig& c) : world_(world), id_(c.id) {
     model_.calibration = c.calibration;
     model_.trigger_to_exposure_ns = c.params.value("t2e_ns", TimeNs{0});
@@ -54,8 +64,17 @@ class StubCamera final : public CameraBackend {
     if (s.extra > 0) sink(makeFrame(*pool, trigger_ns - 10 * kSecond, drivers::FrameStatus::Ok));
     if (s.drop > 0) return;
     const TimeNs ts = trigger_ns + model_.trigger_to_exposure_ns + (s.late > 0 ? s.late_ns : 0);
-    sink(makeFrame(*pool, ts, s.corrupt > 0 ? drivers::FrameStatus::Corrupt
-                                            : drivers::FrameStatus::Ok));
+    drivers::Frame f = makeFrame(*pool, ts, s.corrupt > 0 ? drivers::FrameStatus::Corrupt
+                                                          : drivers::FrameStatus::Ok);
+    if (s.delivery_delay_ns <= 0) {
+      sink(std::move(f));
+      return;
+    }
+    std::lock_guard lock(mutex_);
+    delayed_.push_back({std::chrono::steady_clock::now() + std::chrono::nanoseconds(s.delivery_delay_ns),
+                        std::move(f)});
+    if (!delayed_thread_.joinable()) delayed_thread_ = std::thread([this] { deliverDelayed(); });
+    delayed_cv_.notify_all();
   }
 
   const std::string& id() const { return id_; }
@@ -77,8 +96,37 @@ class StubCamera final : public CameraBackend {
 
   StubWorld& world_;
   std::string id_;
+  // Frames held back by CameraScript::delivery_delay_ns, in trigger order.
+  void deliverDelayed() {
+    std::unique_lock lock(mutex_);
+    while (!stopping_) {
+      if (delayed_.empty()) {
+        delayed_cv_.wait(lock);
+        continue;
+      }
+      const auto due = delayed_.front().first;
+      if (std::chrono::steady_clock::now() < due) {
+        delayed_cv_.wait_until(lock, due);
+        continue;
+      }
+      drivers::Frame f = std::move(delayed_.front().second);
+      delayed_.pop_front();
+      drivers::FrameSink sink = sink_;
+      lock.unlock();
+      if (sink) {
+        f.delivered_ns = world_.clock().now();
+        sink(std::move(f));
+      }
+      lock.lock();
+    }
+  }
+
   drivers::CameraModel model_;
   std::mutex mutex_;
+  std::condition_variable delayed_cv_;
+  std::deque<std::pair<std::chrono::steady_clock::time_point, drivers::Frame>> delayed_;
+  std::thread delayed_thread_;
+  bool stopping_ = false;
   drivers::FrameSink sink_;
   std::shared_ptr<drivers::BufferPool> pool_;
   std::uint64_t sequence_ = 0;
@@ -255,6 +303,7 @@ CameraScript StubWorld::takeScript(const std::string& id, int trigger_number) {
     now.extra = 1;
     --s.extra;
   }
+  now.delivery_delay_ns = s.delivery_delay_ns;
   return now;
 }
 

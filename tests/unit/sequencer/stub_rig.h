@@ -27,6 +27,9 @@ struct CameraScript {
   int late = 0;        // timestamp shifted by late_ns
   TimeNs late_ns = 0;
   int extra = 0;       // also deliver a frame stamped long before the trigger
+  // Not a count: from now on every frame reaches the sequencer this long after
+  // its trigger (a busy host, a slow link), from the camera's own thread.
+  TimeNs delivery_delay_ns = 0;
 };
 
 struct StubTimings {

@@ -33,6 +33,13 @@ struct SequencerOptions {
   TimeNs frame_timeout_ns = 200 * kMillisecond;
   TimeNs poll_interval_ns = 200 * kMicrosecond; // polarizer in-position polling
   std::size_t frame_inbox = 64;                 // bounded; overflow drops, counted
+  // Shots whose frames may still be on their way while the next shot is set
+  // up and fired. A frame that reaches the host late (a busy host, a GigE
+  // resend, a sim camera rendering on loaded cores) then holds back no
+  // trigger: only the sensor's own read-out, which the plan allows for, does.
+  // 1 collects every shot before the next one's setup. Bounds the frames
+  // held per camera by the take thread.
+  std::size_t shots_in_flight = 2;
   // A frame belongs to a shot when its timestamp (start of exposure) lies in
   // [trigger, trigger + trigger_to_exposure + exposure + this].
   TimeNs timestamp_tolerance_ns = 1 * kMillisecond;
