@@ -78,7 +78,7 @@ void Device::setState(DeviceState s, const std::string& reason) {
 }
 
 Status Device::open() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   Status st = [&]() -> Status {
     try {
       return backendBase().open();
@@ -97,7 +97,7 @@ Status Device::open() {
 }
 
 void Device::close() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   try {
     backendBase().close();
   } catch (const std::exception& e) {
@@ -107,7 +107,7 @@ void Device::close() {
 }
 
 Status Device::recover() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   if (state() == DeviceState::Ok) return {};
   Status st = [&]() -> Status {
     try {
@@ -125,7 +125,7 @@ Status Device::recover() {
 bool Device::linkUp() {
   bool lost = false;
   {
-    std::lock_guard<std::mutex> g(call_mutex_);
+    std::lock_guard<PiMutex> g(call_mutex_);
     lost = backendBase().disconnected();
   }
   if (lost) setState(DeviceState::Disconnected, id_ + ": link lost");
@@ -135,7 +135,7 @@ bool Device::linkUp() {
 bool Device::checkLink() {
   bool lost = false;
   {
-    std::lock_guard<std::mutex> g(call_mutex_);
+    std::lock_guard<PiMutex> g(call_mutex_);
     if (state() == DeviceState::Closed) return false;
     lost = backendBase().disconnected() || !backendBase().probeLink();
   }
@@ -144,7 +144,7 @@ bool Device::checkLink() {
 }
 
 Status Device::injectFault(const std::string& fault, int count) {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   Status st = backendBase().injectFault(fault, count);
   if (st) {
     counters_.add("faults_injected");
@@ -189,7 +189,7 @@ nlohmann::json Device::describe() const {
   nlohmann::json counters = counters_.toJson();
   nlohmann::json info;
   {
-    std::lock_guard<std::mutex> g(call_mutex_);
+    std::lock_guard<PiMutex> g(call_mutex_);
     const nlohmann::json extra = backendBase().counters();  // range-for would not keep a temporary alive
     for (const auto& [k, v] : extra.items()) counters[k] = v;
     info = backendBase().info();

@@ -16,17 +16,17 @@ Camera::Camera(std::string id, std::string backend_name, DeviceTiming timing,
       pool_frames_(pool_frames) {}
 
 CameraModel Camera::model() const {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return backend_->model();
 }
 
 Status Camera::prepareTake(const TakeContext& ctx) {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return guarded("prepare", [&] { return backend_->prepareTake(ctx); });
 }
 
 Status Camera::start(FrameSink sink) {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   if (!pool_) {
     const std::size_t bytes = backend_->model().frameBytes();
     if (bytes == 0) return deviceError(id(), "bad_config", id() + ": frame size is zero");
@@ -41,7 +41,7 @@ Status Camera::start(FrameSink sink) {
 }
 
 void Camera::stop() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   try {
     backend_->stop();
   } catch (const std::exception& e) {
@@ -50,7 +50,7 @@ void Camera::stop() {
 }
 
 std::vector<Attachment> Camera::takeAttachments() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   try {
     return backend_->takeAttachments();
   } catch (const std::exception& e) {
@@ -70,7 +70,7 @@ Status Light::setPattern(const Pattern& pattern) {
     return paramError("pattern", "unknown_pattern",
                       "LED " + std::to_string(pattern.led) + " does not exist on this rig");
   const std::vector<float> intensities = pattern.intensities(leds_);
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return guarded("set_pattern", [&] { return backend_->setPattern(pattern, intensities); });
 }
 
@@ -85,7 +85,7 @@ Result<std::size_t> LightBackend::liveEntry() {
 }
 
 bool Light::canSequence() const {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return backend_->canSequence();
 }
 
@@ -106,19 +106,19 @@ Status Light::uploadTable(const std::vector<Pattern>& patterns) {
                         "LED " + std::to_string(p.led) + " does not exist on this rig");
     table.push_back(p.intensities(leds_));
   }
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return guarded("upload_table", [&] { return backend_->uploadTable(table); });
 }
 
 Status Light::selectEntry(std::size_t entry) {
   if (!canSequence()) return notSequencing(id());
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   return guarded("select_entry", [&] { return backend_->selectEntry(entry); });
 }
 
 Result<std::size_t> Light::liveEntry() {
   if (!canSequence()) return notSequencing(id());
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   std::size_t entry = 0;
   Status st = guarded("live_entry", [&]() -> Status {
     auto r = backend_->liveEntry();
@@ -136,14 +136,14 @@ Polarizer::Polarizer(std::string id, std::string backend_name, DeviceTiming timi
       backend_(std::move(backend)) {}
 
 Status Polarizer::moveTo(Polarization target) {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   Status st = guarded("move", [&] { return backend_->moveTo(target); });
   if (st) commanded_.store(target);
   return st;
 }
 
 Result<PolarizerReading> Polarizer::read() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   PolarizerReading reading;
   Status st = guarded("read", [&]() -> Status {
     auto r = backend_->read();
@@ -161,7 +161,7 @@ TriggerOutput::TriggerOutput(std::string id, std::string backend_name, DeviceTim
       backend_(std::move(backend)) {}
 
 Result<TimeNs> TriggerOutput::fire() {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   TimeNs t = 0;
   Status st = guarded("fire", [&]() -> Status {
     auto r = backend_->fire();
@@ -178,7 +178,7 @@ Result<std::vector<ExposureEdge>> TriggerBackend::exposureEdges(TimeNs, TimeNs) 
 }
 
 Result<std::vector<ExposureEdge>> TriggerOutput::exposureEdges(TimeNs fired_ns, TimeNs deadline_ns) {
-  std::lock_guard<std::mutex> g(call_mutex_);
+  std::lock_guard<PiMutex> g(call_mutex_);
   std::vector<ExposureEdge> edges;
   Status st = guarded("exposure_edges", [&]() -> Status {
     auto r = backend_->exposureEdges(fired_ns, deadline_ns);

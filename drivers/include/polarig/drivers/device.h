@@ -23,6 +23,7 @@
 #include <nlohmann/json.hpp>
 
 #include "polarig/common/clock.h"
+#include "polarig/common/pi_mutex.h"
 #include "polarig/common/result.h"
 
 namespace polarig::drivers {
@@ -118,7 +119,9 @@ class Device {
   Status guarded(const char* op, const std::function<Status()>& call);
   void setState(DeviceState s, const std::string& reason);
 
-  mutable std::mutex call_mutex_;
+  // Priority-inheriting: the real-time take thread calls through it while
+  // link checks and requests on normal threads do too.
+  mutable PiMutex call_mutex_;
 
  private:
   std::string id_;
