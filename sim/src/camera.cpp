@@ -13,6 +13,9 @@
 #include <mutex>
 #include <thread>
 
+#include <pthread.h>
+#include <sched.h>
+
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <spdlog/spdlog.h>
@@ -103,15 +106,20 @@ class SimCamera final : public drivers::CameraBackend {
       return {};
     };
     double exposure_ms = 0, readout_ms = 0, t2e_ms = 0, bit_depth = 0, black = 0, gain = 0,
-           seed = 0;
+           seed = 0, render_priority = 0;
     const double t2e_default = c.timing.latency_ns > 0 ? nsToMs(c.timing.latency_ns) : 0.05;
     for (Status st : {get("exposure_ms", 5.0, exposure_ms), get("readout_ms", 10.0, readout_ms),
                       get("trigger_to_exposure_ms", t2e_default, t2e_ms),
                       get("bit_depth", 12, bit_depth), get("black_level", 64, black),
                       get("gain", 1.0, gain), get("ambient", 0.01, ambient_),
                       get("read_noise_dn", 2.0, read_noise_dn_),
-                      get("electrons_per_dn", 4.0, electrons_per_dn_), get("seed", 0, seed)})
+                      get("electrons_per_dn", 4.0, electrons_per_dn_), get("seed", 0, seed),
+                      get("render_priority", 10, render_priority)})
       if (!st) return st;
+    if (render_priority < 0 || render_priority > 98 || std::floor(render_priority) != render_priority)
+      return paramError(c.where + ".params.render_priority", "bad_value",
+                        c.where + ": render_priority must be 0 (normal scheduling) or 1..98");
+    render_priority_ = static_cast<int>(render_priority);
     if (bit_depth < 8 || bit_depth > 16 || std::floor(bit_depth) != bit_depth)
       return paramError(c.where + ".params.bit_depth", "bad_value", c.where + ": bit_depth must be 8..16");
     model_.bit_depth = static_cast<int>(bit_depth);
@@ -406,6 +414,7 @@ class SimCamera final : public drivers::CameraBackend {
 
   // The acquisition thread: deliver each pending shot when it is due.
   void run() {
+    raiseRenderPriority();
     std::unique_lock<std::mutex> lk(mutex_);
     Clock& clock = world_->clock();
     while (!stopping_) {
@@ -427,6 +436,19 @@ class SimCamera final : public drivers::CameraBackend {
       deliver(s, sink, *pool);
       lk.lock();
     }
+  }
+
+  // A real camera's sensor and link do not share the host's cores; this
+  // one renders on them. At SCHED_FIFO (below the sequencer's take thread)
+  // its frames arrive when due however loaded the host is, so what the
+  // sequencer's timing shows is the daemon's, not the simulator's. Best
+  // effort: without the privilege it renders at normal priority.
+  void raiseRenderPriority() {
+    if (render_priority_ <= 0) return;
+    sched_param param{};
+    param.sched_priority = render_priority_;
+    if (const int rc = pthread_setschedparam(pthread_self(), SCHED_FIFO, &param); rc != 0)
+      spdlog::debug("sim camera {}: renders at normal priority ({})", id_, std::strerror(rc));
   }
 
   void deliver(const Shot& s, const drivers::FrameSink& sink, drivers::BufferPool& pool) {
@@ -645,6 +667,7 @@ class SimCamera final : public drivers::CameraBackend {
   float max_value_ = 4095.0f;
   double ambient_ = 0.01;
   double read_noise_dn_ = 2.0;
+  int render_priority_ = 10;  // SCHED_FIFO of the acquisition thread; 0: normal
   double electrons_per_dn_ = 4.0;
   std::uint64_t seed_ = 0;
   drivers::Counters counters_;
