@@ -101,6 +101,25 @@ std::string statusLine(const nlohmann::json& st) {
   return line;
 }
 
+
+// A camera whose pool holds fewer frames than a take needs frames to be
+// written while the take runs: when the disk (or the writer threads' share of
+// a loaded CPU) falls behind, the pool runs dry and frames are dropped and
+// re-shot (`frames_dropped_no_buffer`). Legal, but said once at start.
+void warnOfSmallFramePools(const polarig::config::RigConfig& cfg) {
+  std::size_t most_shots = 0;
+  for (const auto& [name, p] : cfg.protocols) most_shots = std::max(most_shots, p.shots.size());
+  const std::size_t wanted = most_shots + cfg.sequencer.shots_in_flight + 1;
+  for (std::size_t i = 0; i < cfg.devices.size(); ++i) {
+    const auto& d = cfg.devices[i];
+    if (d.kind == polarig::drivers::DeviceKind::Camera && d.pool_frames < wanted)
+      spdlog::warn("{}: devices[{}].buffer_pool_frames {} (camera {}) holds less than a take of {} shots "
+                   "(+{} in flight): frames are dropped whenever storage falls behind during a take; "
+                   "{} would hold a whole take",
+                   cfg.source, i, d.pool_frames, d.id, most_shots, cfg.sequencer.shots_in_flight + 1, wanted);
+  }
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -148,6 +167,7 @@ int main(int argc, char** argv) {
     return fail(std::string("bad config: ") + e.what(), 2);
   }
   if (!storage_flag.empty()) cfg.storage.root = std::filesystem::absolute(storage_flag).lexically_normal();
+  warnOfSmallFramePools(cfg);
   std::shared_ptr<const protocol::Tokens> tokens;
   try {
     if (!http_flag.empty()) cfg.server.http = config::parseListenAddress(http_flag, "--http", "server.http");
