@@ -55,14 +55,23 @@ void ReconstructionWorker::submit(const std::string& take_id, const std::filesys
 }
 
 void ReconstructionWorker::stop() {
+  std::deque<Job> never_started;
   {
     std::lock_guard<std::mutex> g(mutex_);
     if (stopping_) return;
     stopping_ = true;
     cancel_ = true;
     skipped_ += jobs_.size();
-    jobs_.clear();
+    never_started.swap(jobs_);
     cv_.notify_one();
+  }
+  // Takes still waiting get their verdict too, or take.json would say
+  // `pending` until the next start's recovery (at SCHED_IDLE on a busy
+  // machine the worker may not even have picked up the take just captured).
+  for (const Job& job : never_started) {
+    spdlog::warn("[{}] reconstruction not started before shutdown; run polarig reconstruct {} later",
+                 job.take_id, job.dir.string());
+    recordQc(job, {{"state", "skipped"}, {"reason", "shutdown"}});
   }
   if (thread_.joinable()) {
     // SCHED_IDLE gets no CPU while anything else runs: at shutdown the
