@@ -42,6 +42,7 @@ constexpr std::string_view kSubscribe = "events.subscribe";
 constexpr std::string_view kUnsubscribe = "events.unsubscribe";
 constexpr std::string_view kLogin = "auth.login";
 constexpr std::string_view kConnections = "rig.connections";
+constexpr std::string_view kHistory = "events.history";
 
 // A connection closed for a bad message gets this long to read its last
 // error before the socket is closed anyway.
@@ -206,6 +207,8 @@ class Core : public std::enable_shared_from_this<Core> {
     return it->second;
   }
   json connectionList() const;
+  // events.history {after_seq?, limit?, topics?}; {"error": ...} on bad params.
+  json history(const json& params);
 
   ServerOptions options_;
   // Before io_: handlers still queued when io_ is destroyed may hold slots.
@@ -250,6 +253,9 @@ class Core : public std::enable_shared_from_this<Core> {
   std::mutex events_mutex_;  // seq_, subscriptions_ and every Subscription
   std::uint64_t seq_ = 0;
   std::vector<std::shared_ptr<Subscription>> subscriptions_;
+  // The last options.event_history events' params (seq, time, type, fields),
+  // oldest first, for events.history: a page that connects mid-session.
+  std::deque<std::shared_ptr<const json>> history_;
 
   std::atomic<std::uint64_t> events_dropped_{0};
   std::atomic<std::uint64_t> slow_closed_{0};

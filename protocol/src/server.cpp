@@ -287,6 +287,11 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
     return answerResult(std::move(result));
   }
   if (method == kConnections) return answerResult({{"connections", core_.connectionList()}, {"you", id_}});
+  if (method == kHistory) {
+    json result = core_.history(*params);
+    if (result.contains("error")) return answerError(std::move(result["error"]));
+    return answerResult(std::move(result));
+  }
 
   auto m = core_.findMethod(method);
   if (!m)
@@ -855,18 +860,20 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   std::uint64_t seq = 0;
   {
     std::lock_guard lock(events_mutex_);
-    // seq, time and the queues move together, so every connection sees
-    // events in seq order.
+    // seq, time, the history and the queues move together, so every
+    // connection sees events in seq order and the history has no gaps.
     seq = ++seq_;
+    params["seq"] = seq;
+    params["time"] = isoUtc(std::chrono::system_clock::now());
+    params["time_ns"] = monotonicNs();
+    if (options_.event_history > 0) {
+      history_.push_back(std::make_shared<const json>(params));
+      while (history_.size() > options_.event_history) history_.pop_front();
+    }
     std::shared_ptr<const std::string> line;  // serialised once, only if someone listens
     for (auto& sub : subscriptions_) {
       if (!sub->matches(type)) continue;
-      if (!line) {
-        params["seq"] = seq;
-        params["time"] = isoUtc(std::chrono::system_clock::now());
-        params["time_ns"] = monotonicNs();
-        line = std::make_shared<const std::string>(toLine(event));
-      }
+      if (!line) line = std::make_shared<const std::string>(toLine(event));
       sub->queue.push_back({seq, line});
       while (sub->queue.size() > options_.event_buffer) {
         sub->last_dropped_seq = sub->queue.front().seq;
@@ -887,6 +894,60 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   return seq;
 }
 
+// {after_seq?: int >= 0, limit?: int >= 1, topics?: [prefix...]} ->
+// {events: [...], last_seq, oldest_seq, truncated}: the kept events after
+// after_seq that match the topics, the newest `limit` of them, oldest first.
+json Core::history(const json& params) {
+  auto bad = [](const char* field, const std::string& why) {
+    return json{{"error", rpcError(kInvalidParams, "wrong_type", why, {{"field", field}})}};
+  };
+  for (const auto& [key, value] : params.items()) {
+    if (key != "after_seq" && key != "limit" && key != "topics")
+      return json{{"error", rpcError(kInvalidParams, "unknown_field",
+                                     "events.history takes after_seq, limit and topics, not \"" + key + "\".",
+                                     {{"field", key}})}};
+  }
+  std::uint64_t after = 0;
+  if (auto it = params.find("after_seq"); it != params.end()) {
+    if (!it->is_number_integer() || it->get<std::int64_t>() < 0)
+      return bad("after_seq", "\"after_seq\" must be a whole number >= 0 (an event's seq).");
+    after = it->get<std::uint64_t>();
+  }
+  std::size_t limit = std::max<std::size_t>(options_.event_history, 1);
+  if (auto it = params.find("limit"); it != params.end()) {
+    if (!it->is_number_integer() || it->get<std::int64_t>() < 1)
+      return bad("limit", "\"limit\" must be a whole number >= 1.");
+    limit = std::min<std::size_t>(limit, it->get<std::uint64_t>());
+  }
+  std::vector<std::string> topics;
+  if (!parseTopics(params, topics)) return topicsError();
+  if (!params.contains("topics")) topics.emplace_back();
+
+  std::vector<std::shared_ptr<const json>> picked;
+  std::uint64_t last = 0, oldest = 0;
+  {
+    std::lock_guard lock(events_mutex_);
+    last = seq_;
+    oldest = history_.empty() ? seq_ + 1 : (*history_.front())["seq"].get<std::uint64_t>();
+    // Newest first, so `limit` keeps the most recent; reversed below.
+    for (auto it = history_.rbegin(); it != history_.rend() && picked.size() < limit; ++it) {
+      const json& ev = **it;
+      if (ev["seq"].get<std::uint64_t>() <= after) break;
+      const auto& type = ev["type"].get_ref<const std::string&>();
+      if (std::any_of(topics.begin(), topics.end(), [&](const std::string& t) { return type.starts_with(t); }))
+        picked.push_back(*it);
+    }
+  }
+  json events = json::array();
+  for (auto it = picked.rbegin(); it != picked.rend(); ++it) events.push_back(**it);
+  // Something after after_seq is not in the answer: evicted from the ring
+  // (oldest > after + 1) or cut by limit.
+  const bool cut = picked.size() == limit && !picked.empty() &&
+                   (*picked.back())["seq"].get<std::uint64_t>() > after + 1;
+  const bool truncated = (after < last && oldest > after + 1) || cut;
+  return {{"events", std::move(events)}, {"last_seq", last}, {"oldest_seq", oldest}, {"truncated", truncated}};
+}
+
 }  // namespace detail
 
 // ---- Server ----------------------------------------------------------------
@@ -905,7 +966,7 @@ void Server::addMethod(const std::string& name, Handler handler, bool mutating) 
 
 void Server::addMethod(const std::string& name, Handler handler, Access access) {
   if (name == detail::kSubscribe || name == detail::kUnsubscribe || name == detail::kLogin ||
-      name == detail::kConnections) {
+      name == detail::kConnections || name == detail::kHistory) {
     spdlog::warn("protocol: {} is built in; not replaced", name);
     return;
   }
@@ -928,7 +989,7 @@ std::map<std::string, Access> Server::methodTable() const {
     std::lock_guard lock(impl_->methods_mutex_);
     for (const auto& [name, m] : impl_->methods_) out[name] = m.access;
   }
-  for (auto builtin : {detail::kSubscribe, detail::kUnsubscribe, detail::kLogin, detail::kConnections})
+  for (auto builtin : {detail::kSubscribe, detail::kUnsubscribe, detail::kLogin, detail::kConnections, detail::kHistory})
     out[std::string(builtin)] = Access::kRead;
   return out;
 }

@@ -820,6 +820,80 @@ TEST_F(ServerTest, PublishWithoutSubscribersStillCountsSeq) {
   EXPECT_EQ((*e)["params"]["k"], 1);
 }
 
+// events.history (extension): the last event_history events, published
+// with or without subscribers, filtered by after_seq, topics and limit.
+TEST_F(ServerTest, EventHistoryKeepsTheRecentEvents) {
+  options_.event_history = 4;
+  startServer();
+  auto c = connect();
+  auto r = c->call(request(1, "events.history"));
+  ASSERT_TRUE(r.contains("result")) << r.dump();
+  EXPECT_EQ(r["result"]["events"], json::array());
+  EXPECT_EQ(r["result"]["last_seq"], 0);
+  EXPECT_EQ(r["result"]["oldest_seq"], 1);
+  EXPECT_EQ(r["result"]["truncated"], false);
+
+  for (int i = 1; i <= 6; ++i) server_->publish(i % 2 ? "take.started" : "shot.completed", {{"i", i}});
+  r = c->call(request(2, "events.history"))["result"];
+  ASSERT_EQ(r["events"].size(), 4u) << r.dump();  // 1 and 2 fell out of the ring
+  EXPECT_EQ(r["events"][0]["seq"], 3);
+  EXPECT_EQ(r["events"][0]["i"], 3);
+  EXPECT_EQ(r["events"][0]["type"], "take.started");
+  EXPECT_TRUE(r["events"][0]["time"].is_string());
+  EXPECT_TRUE(r["events"][0]["time_ns"].is_number_integer());
+  EXPECT_EQ(r["events"][3]["seq"], 6);
+  EXPECT_EQ(r["last_seq"], 6);
+  EXPECT_EQ(r["oldest_seq"], 3);
+  EXPECT_EQ(r["truncated"], true);  // events 1 and 2 are gone
+
+  r = c->call(request(3, "events.history", {{"after_seq", 4}}))["result"];
+  ASSERT_EQ(r["events"].size(), 2u) << r.dump();
+  EXPECT_EQ(r["events"][0]["seq"], 5);
+  EXPECT_EQ(r["truncated"], false);
+  r = c->call(request(4, "events.history", {{"after_seq", 6}}))["result"];
+  EXPECT_EQ(r["events"], json::array());
+  EXPECT_EQ(r["truncated"], false);
+
+  r = c->call(request(5, "events.history", {{"topics", {"shot."}}}))["result"];
+  ASSERT_EQ(r["events"].size(), 2u) << r.dump();
+  EXPECT_EQ(r["events"][0]["seq"], 4);
+  EXPECT_EQ(r["events"][1]["seq"], 6);
+
+  r = c->call(request(6, "events.history", {{"limit", 1}, {"after_seq", 3}}))["result"];
+  ASSERT_EQ(r["events"].size(), 1u) << r.dump();
+  EXPECT_EQ(r["events"][0]["seq"], 6);  // the newest
+  EXPECT_EQ(r["truncated"], true);
+
+  // The same event, live and from the history, is the same object.
+  ASSERT_TRUE(c->call(request(7, "events.subscribe"))["result"].is_object());
+  const auto seq = server_->publish("state.changed", {{"state", "idle"}});
+  auto live = c->readJson();
+  ASSERT_TRUE(live);
+  r = c->call(request(8, "events.history", {{"after_seq", seq - 1}}))["result"];
+  ASSERT_EQ(r["events"].size(), 1u);
+  EXPECT_EQ(r["events"][0], (*live)["params"]);
+
+  expectError(c->call(request(9, "events.history", {{"after_seq", -1}})), -32602, "wrong_type", 9);
+  expectError(c->call(request(10, "events.history", {{"limit", 0}})), -32602, "wrong_type", 10);
+  expectError(c->call(request(11, "events.history", {{"limit", "3"}})), -32602, "wrong_type", 11);
+  expectError(c->call(request(12, "events.history", {{"topics", "take."}})), -32602, "wrong_type", 12);
+  auto u = c->call(request(13, "events.history", {{"since", 1}}));
+  expectError(u, -32602, "unknown_field", 13);
+  EXPECT_EQ(u["error"]["data"]["field"], "since");
+  EXPECT_EQ(server_->methodTable().count("events.history"), 1u);
+}
+
+TEST_F(ServerTest, EventHistoryZeroKeepsNothing) {
+  options_.event_history = 0;
+  startServer();
+  server_->publish("a", json::object());
+  auto c = connect();
+  auto r = c->call(request(1, "events.history"))["result"];
+  EXPECT_EQ(r["events"], json::array());
+  EXPECT_EQ(r["last_seq"], 1);
+  EXPECT_EQ(r["truncated"], true);
+}
+
 TEST_F(ServerTest, StopClosesClientsAndCallsOnDisconnect) {
   startServer();
   auto c = connect();

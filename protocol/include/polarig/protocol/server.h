@@ -101,6 +101,7 @@ struct ServerOptions {
   std::string socket_path;
   std::size_t max_line_bytes = 1 << 20;   // longer: -32600 message_too_large, close
   std::size_t event_buffer = 1024;        // per connection; oldest dropped beyond
+  std::size_t event_history = 1000;       // recent events kept for events.history (0: none)
   std::size_t max_connections = 128;
   std::size_t max_pending_bytes = 16 << 20;  // unwritten responses; beyond: close
 
