@@ -6,6 +6,9 @@ import { Rpc, RpcError } from './rpc.js';
 import { analyse, drawHistogram, loadImage, percent } from './images.js';
 
 const TOKEN_KEY = 'polarig.token';
+// The lock key outlives the tab (PROTOCOL.md: "an operator console may
+// crash and come back with its key"): localStorage, this origin only.
+const LOCK_KEY = 'polarig.lock';
 const LOG_LIMIT = 300;
 const STATUS_POLL_MS = 2000;
 const DEVICES_POLL_MS = 5000;
@@ -50,7 +53,16 @@ const state = {
   stripCamera: null,
   browseSession: null,
   holding: null,
+  lock: null, // {key, owner} while this console holds the rig lock
+  lastSeq: 0, // the newest event seq seen in this daemon run
+  runId: null, // events.history run_id: seq restarts with each daemon run
 };
+
+try {
+  state.lock = JSON.parse(localStorage.getItem(LOCK_KEY) || 'null');
+} catch {
+  state.lock = null;
+}
 
 let rpc = null;
 let statusTimer = null;
@@ -130,15 +142,48 @@ function showError(text) {
 }
 
 // Runs a control call; a refusal is shown in words, never silently dropped.
+// While this console holds the lock, every changing call carries its key.
 async function control(what, method, params = {}) {
+  const withKey = state.lock && !method.startsWith('lock.') ? { ...params, lock_key: state.lock.key } : params;
   try {
-    const r = await rpc.call(method, params);
+    const r = await rpc.call(method, withKey);
     $('error-banner').hidden = true;
     return r;
   } catch (e) {
+    if (e.code === -32004 && state.lock && !method.startsWith('lock.')) {
+      // Our key no longer opens the lock (released elsewhere, daemon restarted).
+      setLock(null);
+      renderStatus();
+    }
     showError(`${what}: ${errorWords(e)}`);
     return undefined;
   }
+}
+
+function setLock(lock) {
+  state.lock = lock;
+  if (lock) localStorage.setItem(LOCK_KEY, JSON.stringify(lock));
+  else localStorage.removeItem(LOCK_KEY);
+}
+
+async function takeLock() {
+  const owner = $('lock-owner').value.trim() || (state.session && state.session.operator) || 'console';
+  const r = await control('Could not take the lock', 'lock.acquire', { owner });
+  if (r && r.lock_key) setLock({ key: r.lock_key, owner: r.owner || owner });
+  await refreshStatus();
+}
+
+async function releaseLock() {
+  if (!state.lock) return;
+  try {
+    await rpc.call('lock.release', { lock_key: state.lock.key });
+    setLock(null);
+  } catch (e) {
+    // not_locked: it is gone already; locked: our key is not the lock's.
+    if (e.reason === 'not_locked' || e.code === -32004) setLock(null);
+    showError(`Could not release the lock: ${errorWords(e)}`);
+  }
+  await refreshStatus();
 }
 
 // --- event log -------------------------------------------------------------
@@ -154,14 +199,63 @@ function eventSummary(ev) {
   return parts.join(' · ');
 }
 
-function logEvent(ev) {
+// Newest first. An event is shown once (live and from events.history it
+// has the same seq); one from the history goes where its seq belongs.
+// `epoch` counts daemon runs seen by this page: seq restarts with each.
+let logEpoch = 0;
+function logEvent(ev, fromHistory = false) {
   const list = $('event-log');
+  const seq = Number(ev.seq);
+  if (ev.type !== 'events.dropped' && Number.isFinite(seq)) {
+    if (list.querySelector(`li[data-epoch="${logEpoch}"][data-seq="${seq}"]`)) return;
+  }
   const bad = /fail|fault|error|dropped|aborted|interrupted/.test(ev.type) ? 'bad' : '';
-  list.prepend(el('li', { class: bad },
+  const item = el('li', { class: [bad, fromHistory ? 'history' : ''].filter(Boolean).join(' ') || undefined, dataset: { seq: String(seq), epoch: String(logEpoch) } },
     el('span', { class: 'log-time', text: (ev.time || '').slice(11, 23) }),
     el('span', { class: 'log-type', text: ev.type }),
-    el('span', { class: 'log-text', text: eventSummary(ev) })));
+    el('span', { class: 'log-text', text: eventSummary(ev) }));
+  let before = null;
+  if (fromHistory) {
+    for (const li of list.children) {
+      if (Number(li.dataset.epoch) < logEpoch || Number(li.dataset.seq) < seq) { before = li; break; }
+    }
+  } else {
+    before = list.firstChild;
+  }
+  list.insertBefore(item, before);
+  if (Number.isFinite(seq) && ev.type !== 'events.dropped') state.lastSeq = Math.max(state.lastSeq, seq);
   while (list.children.length > LOG_LIMIT) list.lastChild.remove();
+}
+
+function logNote(text) {
+  $('event-log').prepend(el('li', { class: 'divider', dataset: { seq: String(state.lastSeq + 0.5), epoch: String(logEpoch) }, text }));
+}
+
+// Before subscribing: has polarigd restarted since this page last listened?
+// (A new run_id: seq began again at 1, so old seqs mean nothing.)
+async function checkRun() {
+  const r = await rpc.call('events.history', { limit: 1 });
+  if (state.runId !== null && r.run_id !== state.runId) {
+    logEpoch += 1;
+    state.lastSeq = 0;
+    logNote('polarigd restarted: the events of its new run are above');
+  }
+  state.runId = r.run_id;
+}
+
+// After subscribing: what happened while this page was not listening (all
+// the kept events on a first connect or after events.dropped; those after
+// the newest seen on a reconnect). Duplicates of live events are skipped.
+async function catchUpEvents(all = false) {
+  const params = { limit: LOG_LIMIT };
+  const resuming = !all && state.lastSeq > 0;
+  if (resuming) params.after_seq = state.lastSeq;
+  const r = await rpc.call('events.history', params);
+  if (resuming && r.truncated) logNote('some events from while this page was away are no longer kept');
+  for (const ev of r.events || []) logEvent(ev, true);
+  const n = (r.events || []).length;
+  if (n) $('log-note').textContent = `${n} from history`;
+  metrics.historyEvents = (r.events || []).length;
 }
 
 // --- rendering -------------------------------------------------------------
@@ -187,11 +281,29 @@ function renderConnection(kind, detail = {}) {
   renderControls();
 }
 
+function renderLock() {
+  const held = state.status && state.status.lock;
+  const mine = Boolean(held && state.lock);
+  const box = $('lock-box');
+  box.className = `lock-box ${!held ? 'lock-free' : mine ? 'lock-mine' : 'lock-other'}`;
+  $('lock-holder').textContent = !held ? 'not locked'
+    : mine ? `LOCKED BY ${held.owner} (this console)` : `LOCKED BY ${held.owner}`;
+  box.title = held && !mine ? 'Another client holds the rig lock: changes from here are refused until it is released.' : '';
+  const viewer = state.role === 'viewer';
+  const offline = !state.connected;
+  $('lock-take').disabled = viewer || offline || Boolean(held);
+  $('lock-owner').disabled = viewer || offline || Boolean(held);
+  $('lock-release').disabled = viewer || offline || !mine;
+}
+
 function renderControls() {
   const viewer = state.role === 'viewer';
   const offline = !state.connected;
-  for (const e of document.querySelectorAll('.ctl')) e.disabled = viewer || offline;
-  if (viewer || offline) return;
+  // Locked by someone else: the daemon refuses every change from here.
+  const lockedOut = Boolean(state.status && state.status.lock && !state.lock);
+  renderLock();
+  for (const e of document.querySelectorAll('.ctl')) e.disabled = viewer || offline || lockedOut;
+  if (viewer || offline || lockedOut) return;
   const st = state.status ? state.status.state : 'idle';
   const session = state.status && state.status.session;
   const running = st === 'capturing' || st === 'holding' || st === 'paused';
@@ -206,6 +318,10 @@ function renderControls() {
   $('queue-start').disabled = !session || running || queueRunning || !(state.queue && state.queue.items.length);
   $('queue-stop').disabled = !queueRunning;
   $('queue-continue').disabled = st !== 'holding';
+  // devices.set is refused while a take runs (docs/protocol.md).
+  const manualOff = st === 'capturing';
+  for (const e of $('manual').querySelectorAll('.ctl')) e.disabled = manualOff;
+  $('manual-led').disabled = manualOff || $('manual-pattern').value !== 'point';
 }
 
 function renderStatus() {
@@ -214,7 +330,8 @@ function renderStatus() {
   const box = $('rig-state');
   box.textContent = STATE_WORDS[s.state] || s.state.toUpperCase();
   box.className = `rig-state state-${s.state}`;
-  $('lock-holder').textContent = s.lock ? `locked by ${s.lock.owner}` : 'not locked';
+  // The lock is gone (released elsewhere, or the daemon restarted): so is our key.
+  if (!s.lock && state.lock) setLock(null);
   const c = s.counters || {};
   const shown = [
     ['takes complete', c.takes_complete], ['takes failed', c.takes_failed], ['takes aborted', c.takes_aborted],
@@ -267,6 +384,16 @@ function renderDevices() {
       el('td', { text: [wrong, armed].filter(Boolean).join(' · ') }),
       el('td', { class: 'dev-counters', text: facts.join(', ') }));
   }));
+  for (const [id, kind] of [['manual-light', 'light'], ['manual-polarizer', 'polarizer']]) {
+    const sel = $(id);
+    const ids = state.devices.filter((d) => d.kind === kind).map((d) => d.id);
+    if ([...sel.options].map((o) => o.value).join() !== ids.join()) {
+      const keep = sel.value;
+      sel.replaceChildren(...ids.map((d) => el('option', { value: d, text: d })));
+      if (ids.includes(keep)) sel.value = keep;
+    }
+  }
+  // No max on the LED number: the daemon names a wrong one (unknown_pattern).
   const simDevice = $('sim-device');
   const current = simDevice.value;
   const simDevices = state.devices.filter((d) => d.backend === 'sim');
@@ -548,13 +675,47 @@ function renderPreviews(box, takePath, cams, geometry) {
   for (const [cam, dir] of meshDirs) {
     items.push({ path: `${dir}/preview.png`, label: `${cam} mesh`, mesh: `${dir}/mesh.ply` });
   }
-  box.replaceChildren(...items.map((it) => {
+  const figures = items.map((it) => {
     const url = filesUrl(it.path);
     const fig = el('figure', { class: 'preview' },
       el('img', { src: url, alt: it.label, loading: 'lazy', onerror: () => fig.remove() }),
-      el('figcaption', {}, it.label, it.mesh ? [' · ', el('a', { href: filesUrl(it.mesh), download: '' }, 'mesh.ply')] : []));
+      el('figcaption', {}, it.label, it.mesh ? [' · ', el('a', { href: filesUrl(it.mesh), download: '' }, 'mesh.ply'), ' ',
+        el('button', { type: 'button', class: 'small mesh-3d', onclick: (e) => open3d(fig, it.mesh, e.target) }, '3D view')] : []));
     return fig;
-  }));
+  });
+  // The maps succeeded and the geometry did not: say so in words.
+  const geometryError = geometry && geometry.error
+    ? el('div', { class: 'bad geometry-error', text: `No geometry: ${geometry.error}${geometry.reason ? ` (${geometry.reason})` : ''}` }) : null;
+  box.replaceChildren(...figures, ...(geometryError ? [geometryError] : []));
+}
+
+// Loads mesh.ply and shows it turnable in the figure (console/mesh.js); the
+// file is fetched only when asked (a face is a few MB).
+async function open3d(fig, meshPath, button) {
+  button.disabled = true;
+  const status = el('div', { class: 'mesh-status', text: 'loading mesh.ply…' });
+  fig.append(status);
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), 60000);
+  try {
+    const r = await fetch(filesUrl(meshPath), { headers: { Authorization: `Bearer ${state.token}` }, signal: ctl.signal });
+    if (!r.ok) throw new Error(`mesh.ply: HTTP ${r.status}`);
+    const { parsePly, showMesh } = await import('./mesh.js');
+    const mesh = parsePly(await r.arrayBuffer());
+    const canvas = el('canvas', { class: 'mesh-view', width: 480, height: 400, title: 'drag to turn, wheel to zoom' });
+    fig.querySelector('img').replaceWith(canvas);
+    const view = showMesh(canvas, mesh);
+    canvas.dataset.vertices = String(mesh.vertices);
+    canvas.dataset.triangles = String(mesh.indices.length / 3);
+    canvas.dataset.lit = view.litFraction().toFixed(3);
+    status.textContent = `${mesh.vertices.toLocaleString()} vertices · ${(mesh.indices.length / 3).toLocaleString()} triangles · drag to turn`;
+  } catch (e) {
+    status.textContent = `3D view unavailable: ${e.name === 'AbortError' ? 'mesh.ply took over 60 s' : e.message}`;
+    status.classList.add('bad');
+    button.disabled = false;
+  } finally {
+    clearTimeout(timer);
+  }
 }
 
 // --- take browser ------------------------------------------------------------
@@ -783,10 +944,12 @@ function onEvent(ev) {
       refreshQueue();
       break;
     case 'lock.changed':
+      if (!ev.locked && state.lock) setLock(null);
       refreshStatus();
       break;
     case 'events.dropped':
       refreshAll();
+      catchUpEvents(true).catch(() => {});
       break;
     default:
       break;
@@ -801,8 +964,16 @@ async function onReady(login) {
   $('role').textContent = state.role === 'viewer' ? 'VIEWER · read only' : state.role.toUpperCase();
   $('role').className = `role role-${state.role}`;
   document.body.classList.toggle('viewer', state.role === 'viewer');
+  let history = true;
+  try {
+    await checkRun();
+  } catch (e) {
+    history = false; // an older polarigd without events.history
+    $('log-note').textContent = `no history: ${errorWords(e)}`;
+  }
   await rpc.call('events.subscribe', {});
   state.info = await rpc.call('rig.info');
+  if (history) await catchUpEvents().catch((e) => { $('log-note').textContent = `no history: ${errorWords(e)}`; });
   $('rig-name').textContent = `${state.info.name} · polarigd ${state.info.version}${state.info.sim ? ' · simulated' : ''}`;
   $('sim-form').hidden = !state.info.sim;
   renderProtocols();
@@ -901,6 +1072,23 @@ function wireControls() {
   $('queue-stop').addEventListener('click', () => control('Could not stop the queue', 'queue.stop'));
   $('queue-clear').addEventListener('click', () => control('Could not clear the queue', 'queue.clear'));
   $('queue-continue').addEventListener('click', () => control('Could not continue', 'queue.continue'));
+  $('lock-take').addEventListener('click', takeLock);
+  $('lock-release').addEventListener('click', releaseLock);
+  $('manual-pattern').addEventListener('change', renderControls);
+  $('manual-light-form').addEventListener('submit', async (e) => {
+    e.preventDefault();
+    const p = $('manual-pattern').value;
+    const pattern = p === 'point' ? `point:${Number($('manual-led').value || 0)}` : p;
+    const id = $('manual-light').value;
+    const r = await control(`Could not set ${id}`, 'devices.set', { id, pattern });
+    if (r) $('manual-result').textContent = `${r.id}: ${r.pattern} (set ${new Date().toLocaleTimeString()})`;
+  });
+  $('manual-polarizer-form').addEventListener('submit', async (e) => {
+    e.preventDefault();
+    const id = $('manual-polarizer').value;
+    const r = await control(`Could not set ${id}`, 'devices.set', { id, state: $('manual-polarizer-state').value });
+    if (r) $('manual-result').textContent = `${r.id}: ${r.state} (set ${new Date().toLocaleTimeString()})`;
+  });
   $('sim-device').addEventListener('change', renderSimFaults);
   $('sim-form').addEventListener('submit', (e) => {
     e.preventDefault();
