@@ -229,6 +229,7 @@ int main(int argc, char** argv) {
   if (cfg.server.tcp) sopts.tcp = toListen(*cfg.server.tcp);
   if (cfg.server.http) sopts.http = toListen(*cfg.server.http);
   sopts.tokens = tokens;
+  sopts.tokens_file = cfg.auth.tokens_file;  // re-read when it changes (docs/protocol.md)
   sopts.console_dir = cfg.server.console_dir.empty() ? daemon::defaultConsoleDir() : cfg.server.console_dir;
   sopts.files_root = cfg.storage.root;
   sopts.login_timeout = std::chrono::milliseconds(static_cast<long>(cfg.server.login_timeout_s * 1000));

@@ -207,6 +207,9 @@ class Core : public std::enable_shared_from_this<Core> {
     return it->second;
   }
   json connectionList() const;
+  // The token's role under the current tokens (re-read first if the tokens
+  // file changed). Any thread.
+  std::optional<Role> checkToken(std::string_view token);
   // events.history {after_seq?, limit?, topics?}; {"error": ...} on bad params.
   json history(const json& params);
 
@@ -256,11 +259,28 @@ class Core : public std::enable_shared_from_this<Core> {
   // The last options.event_history events' params (seq, time, type, fields),
   // oldest first, for events.history: a page that connects mid-session.
   std::deque<std::shared_ptr<const json>> history_;
+  // Random per daemon start: seq restarts at 1 with a new run, so a client
+  // holding an after_seq learns it belongs to another run.
+  const std::string run_id_;
 
   std::atomic<std::uint64_t> events_dropped_{0};
   std::atomic<std::uint64_t> slow_closed_{0};
   std::atomic<std::uint64_t> refused_{0};
   std::atomic<std::uint64_t> logins_failed_{0};
+  std::atomic<std::uint64_t> tokens_reloaded_{0};
+
+  // The tokens in force and the tokens file's identity when they were read.
+  struct FileStamp {
+    bool present = false;
+    dev_t dev = 0;
+    ino_t ino = 0;
+    off_t size = 0;
+    std::int64_t mtime_ns = 0;
+    bool operator==(const FileStamp&) const = default;
+  };
+  std::mutex tokens_mutex_;
+  std::shared_ptr<const Tokens> tokens_;  // guarded by tokens_mutex_
+  FileStamp tokens_stamp_;                // guarded by tokens_mutex_
 
  private:
   Status listenUnix();

@@ -408,7 +408,7 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
         token = cookieValue(std::string_view(it->value().data(), it->value().size()), "token").value_or("");
     if (token.empty()) token = queryParam(query, "token").value_or("");
     if (token.empty()) return FilesAuth::kMissing;
-    if (core_.options_.tokens && core_.options_.tokens->check(token)) return FilesAuth::kOk;
+    if (core_.checkToken(token)) return FilesAuth::kOk;
     ++core_.logins_failed_;
     return FilesAuth::kWrong;
   }
@@ -417,7 +417,7 @@ class HttpSession : public std::enable_shared_from_this<HttpSession> {
     Role role = Role::kNone;
     const std::string_view bearer = bearerToken(req);
     if (!bearer.empty()) {
-      const auto r = core_.options_.tokens ? core_.options_.tokens->check(bearer) : std::nullopt;
+      const auto r = core_.checkToken(bearer);
       if (!r) {
         // The same slow-down as a wrong auth.login, then 401.
         ++core_.logins_failed_;

@@ -14,6 +14,7 @@
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
+#include <random>
 #include <utility>
 
 #include <spdlog/spdlog.h>
@@ -348,8 +349,7 @@ void Connection::login(const json& id, bool has_id, const json& params, const st
     return answer(toRpcError(paramError("token", "missing", "auth.login needs {token}.")), {});
   if (!it->is_string())
     return answer(toRpcError(paramError("token", "wrong_type", "\"token\" must be a string.")), {});
-  const auto role = core_.options_.tokens ? core_.options_.tokens->check(it->get_ref<const std::string&>())
-                                          : std::nullopt;
+  const auto role = core_.checkToken(it->get_ref<const std::string&>());
   if (role) {
     role_ = *role;
     login_failures_ = 0;
@@ -540,7 +540,62 @@ void Connection::close(std::string_view why) {
 
 // ---- Core ------------------------------------------------------------------
 
-Core::Core(ServerOptions options) : options_(std::move(options)), accept_retry_(io_) {
+namespace {
+std::string randomRunId() {
+  std::random_device rd;
+  std::uniform_int_distribution<int> hex(0, 15);
+  std::string id(16, '0');
+  for (auto& c : id) c = "0123456789abcdef"[hex(rd)];
+  return id;
+}
+}  // namespace
+
+namespace {
+Core::FileStamp stampOf(const std::filesystem::path& file) {
+  struct stat st {};
+  Core::FileStamp s;
+  if (file.empty() || ::stat(file.c_str(), &st) != 0) return s;
+  s.present = true;
+  s.dev = st.st_dev;
+  s.ino = st.st_ino;
+  s.size = st.st_size;
+  s.mtime_ns = static_cast<std::int64_t>(st.st_mtim.tv_sec) * 1'000'000'000 + st.st_mtim.tv_nsec;
+  return s;
+}
+}  // namespace
+
+std::optional<Role> Core::checkToken(std::string_view token) {
+  std::shared_ptr<const Tokens> tokens;
+  {
+    std::lock_guard lock(tokens_mutex_);
+    if (!options_.tokens_file.empty()) {
+      const FileStamp now = stampOf(options_.tokens_file);
+      if (!(now == tokens_stamp_)) {
+        // Once per change: a refused file is not re-read until it changes again.
+        tokens_stamp_ = now;
+        const std::string file = options_.tokens_file.string();
+        if (!now.present) {
+          spdlog::warn("protocol: tokens file {} is gone; the tokens read before stay in force", file);
+        } else if (auto loaded = Tokens::load(options_.tokens_file); !loaded) {
+          spdlog::warn("protocol: tokens file {} changed but is not used: {}; the tokens read before stay in force",
+                       file, loaded.error().message);
+        } else {
+          tokens_ = std::make_shared<const Tokens>(std::move(loaded).value());
+          ++tokens_reloaded_;
+          spdlog::info("protocol: tokens file {} changed: re-read, {} tokens (connections keep their roles)", file,
+                       tokens_->size());
+        }
+      }
+    }
+    tokens = tokens_;
+  }
+  return tokens ? tokens->check(token) : std::nullopt;
+}
+
+Core::Core(ServerOptions options)
+    : options_(std::move(options)), accept_retry_(io_), run_id_(randomRunId()) {
+  tokens_ = options_.tokens;
+  tokens_stamp_ = stampOf(options_.tokens_file);
   options_.event_buffer = std::max<std::size_t>(options_.event_buffer, 1);
   options_.file_workers = std::max<std::size_t>(options_.file_workers, 1);
 }
@@ -945,7 +1000,8 @@ json Core::history(const json& params) {
   const bool cut = picked.size() == limit && !picked.empty() &&
                    (*picked.back())["seq"].get<std::uint64_t>() > after + 1;
   const bool truncated = (after < last && oldest > after + 1) || cut;
-  return {{"events", std::move(events)}, {"last_seq", last}, {"oldest_seq", oldest}, {"truncated", truncated}};
+  return {{"events", std::move(events)}, {"last_seq", last}, {"oldest_seq", oldest}, {"truncated", truncated},
+          {"run_id", run_id_}};
 }
 
 }  // namespace detail
@@ -1021,6 +1077,7 @@ std::uint64_t Server::eventsDropped() const { return impl_->events_dropped_; }
 std::uint64_t Server::slowClientsClosed() const { return impl_->slow_closed_; }
 std::uint64_t Server::connectionsRefused() const { return impl_->refused_; }
 std::uint64_t Server::loginsFailed() const { return impl_->logins_failed_; }
+std::uint64_t Server::tokensReloaded() const { return impl_->tokens_reloaded_; }
 std::size_t Server::connections() const { return impl_->connection_count_; }
 const std::string& Server::socketPath() const { return impl_->options_.socket_path; }
 std::string Server::tcpAddress() const { return impl_->tcp_address_; }

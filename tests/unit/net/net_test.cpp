@@ -481,5 +481,51 @@ TEST_F(NetTest, BadListenAddressNamesTheField) {
   EXPECT_NE(st.error().message.find("server.http"), std::string::npos) << st.error().message;
 }
 
+// The tokens file is re-read when it changes (mtime, size or inode), checked
+// at each login; a changed file that is refused keeps the tokens before.
+TEST_F(NetTest, ChangedTokensFileIsReReadAtTheNextLogin) {
+  const fs::path file = dir_ / "tokens";
+  auto write = [&](const std::string& text, mode_t mode) {
+    const fs::path tmp = dir_ / "tokens.new";
+    {
+      std::ofstream(tmp) << text;
+    }
+    ASSERT_EQ(::chmod(tmp.c_str(), mode), 0);
+    fs::rename(tmp, file);  // a new inode: seen even within one mtime tick
+  };
+  const std::string second = "operator-second-token-0123456789";
+  write(std::string("operator ") + kOperatorToken + "\n", 0600);
+  auto loaded = Tokens::load(file);
+  ASSERT_TRUE(loaded.ok()) << loaded.error().message;
+  options_.tokens = std::make_shared<const Tokens>(std::move(loaded).value());
+  options_.tokens_file = file;
+  startServer();
+
+  TcpClient before(tcp_);
+  EXPECT_EQ(before.call("auth.login", {{"token", kOperatorToken}})["result"]["role"], "operator");
+  EXPECT_EQ(reason(before.call("auth.login", {{"token", second}})), "bad_token");
+  EXPECT_EQ(server_->tokensReloaded(), 0u);
+
+  write("viewer " + second + "\n", 0600);  // the first token is withdrawn
+  TcpClient after(tcp_);
+  EXPECT_EQ(after.call("auth.login", {{"token", second}})["result"]["role"], "viewer");
+  EXPECT_EQ(reason(after.call("auth.login", {{"token", kOperatorToken}})), "bad_token");
+  EXPECT_EQ(server_->tokensReloaded(), 1u);
+  // A connection logged in before keeps its role, though its token is withdrawn.
+  EXPECT_EQ(before.call("whoami")["result"]["role"], "operator");
+
+  // Readable by others: refused, the tokens before stay (and it is not re-read again).
+  write(std::string("operator ") + kOperatorToken + "\n", 0644);
+  TcpClient refused(tcp_);
+  EXPECT_EQ(refused.call("auth.login", {{"token", second}})["result"]["role"], "viewer");
+  EXPECT_EQ(reason(refused.call("auth.login", {{"token", kOperatorToken}})), "bad_token");
+  EXPECT_EQ(server_->tokensReloaded(), 1u);
+  // Made 0600 (a chmod changes no mtime, size or inode: rewritten instead).
+  write(std::string("operator ") + kOperatorToken + "\n", 0600);
+  TcpClient fixed(tcp_);
+  EXPECT_EQ(fixed.call("auth.login", {{"token", kOperatorToken}})["result"]["role"], "operator");
+  EXPECT_EQ(server_->tokensReloaded(), 2u);
+}
+
 }  // namespace
 }  // namespace polarig::protocol

@@ -832,6 +832,8 @@ TEST_F(ServerTest, EventHistoryKeepsTheRecentEvents) {
   EXPECT_EQ(r["result"]["last_seq"], 0);
   EXPECT_EQ(r["result"]["oldest_seq"], 1);
   EXPECT_EQ(r["result"]["truncated"], false);
+  const auto run = r["result"]["run_id"];
+  ASSERT_TRUE(run.is_string() && run.get<std::string>().size() == 16) << r.dump();
 
   for (int i = 1; i <= 6; ++i) server_->publish(i % 2 ? "take.started" : "shot.completed", {{"i", i}});
   r = c->call(request(2, "events.history"))["result"];
@@ -845,6 +847,7 @@ TEST_F(ServerTest, EventHistoryKeepsTheRecentEvents) {
   EXPECT_EQ(r["last_seq"], 6);
   EXPECT_EQ(r["oldest_seq"], 3);
   EXPECT_EQ(r["truncated"], true);  // events 1 and 2 are gone
+  EXPECT_EQ(r["run_id"], run);  // the same daemon run
 
   r = c->call(request(3, "events.history", {{"after_seq", 4}}))["result"];
   ASSERT_EQ(r["events"].size(), 2u) << r.dump();

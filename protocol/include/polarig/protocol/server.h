@@ -110,6 +110,10 @@ struct ServerOptions {
   std::optional<ListenAddress> http;  // HTTP/1.1: /, /rpc (WebSocket), /files
   // Needed for any login; a TCP/HTTP listener without tokens accepts nobody.
   std::shared_ptr<const Tokens> tokens;
+  // Where `tokens` came from: re-read when its mtime, size or inode changes,
+  // checked at each token check (login, bearer upgrade, /files); a file that
+  // cannot be read or is refused keeps the tokens loaded before. Empty: never.
+  std::filesystem::path tokens_file;
   std::filesystem::path console_dir;  // served at /; missing: a page says so
   std::filesystem::path files_root;   // served read-only at /files; empty: 404
   // A TCP/WebSocket connection that has not logged in after this is closed.
@@ -173,6 +177,7 @@ class Server {
   std::uint64_t connectionsRefused() const; // beyond max_connections
   std::size_t connections() const;           // JSON-RPC connections, every transport
   std::uint64_t loginsFailed() const;
+  std::uint64_t tokensReloaded() const;  // times the tokens file was re-read and taken
   const std::string& socketPath() const;
   // The bound "host:port" after listen() (port 0 resolved); empty when off.
   std::string tcpAddress() const;
