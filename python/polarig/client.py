@@ -310,6 +310,20 @@ class Client:
         params = {} if topics is None else {"topics": list(topics)}
         return self.call("events.subscribe", params)["subscribed"]
 
+    def history(self, after_seq: int | None = None, limit: int | None = None,
+                topics: Iterable[str] | None = None) -> dict:
+        """events.history: the daemon's recent events (its last 1000), oldest
+        first, those after `after_seq` matching `topics`; the answer also
+        has last_seq, oldest_seq, truncated and run_id (docs/protocol.md)."""
+        params: dict = {}
+        if after_seq is not None:
+            params["after_seq"] = after_seq
+        if limit is not None:
+            params["limit"] = limit
+        if topics is not None:
+            params["topics"] = list(topics)
+        return self.call("events.history", params)
+
     def next_event(self, timeout: float | None = DEFAULT_TIMEOUT) -> dict:
         """The oldest buffered event (consumed), waiting up to `timeout`
         seconds (None: as long as the connection lives)."""

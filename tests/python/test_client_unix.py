@@ -197,6 +197,25 @@ class UnixSocketClient(unittest.TestCase):
         with self.assertRaises(polarig.ConnectionClosed):
             polarig.connect(os.path.join(self.daemon.dir, "no-such.sock"))
 
+    def test_history_shows_events_from_before_connecting(self):
+        self.close_session()
+        opened = self.rig.call("session.open", subject="pyhistory")["session_id"]
+        self.rig.call("session.close")
+        late = polarig.connect(self.daemon.socket)
+        self.addCleanup(late.close)
+        h = late.history(topics=["session."])
+        mine = [e for e in h["events"] if e.get("session_id") == opened]
+        self.assertEqual([e["type"] for e in mine], ["session.opened", "session.closed"])
+        seqs = [e["seq"] for e in h["events"]]
+        self.assertEqual(seqs, sorted(seqs))
+        self.assertGreaterEqual(h["last_seq"], mine[-1]["seq"])
+        self.assertEqual(late.history(after_seq=h["last_seq"])["events"], [])
+        self.assertEqual(len(late.history(limit=1)["events"]), 1)
+        self.assertEqual(h["run_id"], late.history()["run_id"])
+        with self.assertRaises(polarig.PolarigError) as cm:
+            late.history(limit=0)
+        self.assertEqual((cm.exception.code, cm.exception.reason), (-32602, "wrong_type"))
+
     def test_bounded_event_buffer_counts_drops(self):
         c = polarig.connect(self.daemon.socket, event_buffer=2)
         self.addCleanup(c.close)
