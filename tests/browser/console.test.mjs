@@ -10,12 +10,14 @@ import assert from 'node:assert/strict';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
+import { fileURLToPath } from 'node:url';
 import { chromium } from 'playwright-core';
 import { OPERATOR_TOKEN, VIEWER_TOKEN, startDaemon } from './daemon.mjs';
 
 const CHROMIUM = process.env.CHROMIUM || '/usr/bin/chromium';
 const SHOTS_DIR = process.env.SCREENSHOT_DIR || path.join(os.tmpdir(), 'polarig-console-screenshots');
 const POLARIGD = process.env.POLARIGD;
+const SOURCE_DIR = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../..');
 
 let daemon;
 let browser;
@@ -95,6 +97,65 @@ test('an operator logs in and sees the rig; first paint measured on reload', asy
   assert.ok(paint.firstContentfulPaintMs !== null, 'chromium reported no first-contentful-paint');
 });
 
+// Sends one JSON-RPC call over a WebSocket of its own from inside `page`
+// (logged in with `token`); resolves the answer's error or result.
+function rawCall(page, token, method, params) {
+  return page.evaluate(([tok, m, p]) => new Promise((resolve) => {
+    const ws = new WebSocket(`ws://${location.host}/rpc`);
+    ws.onopen = () => ws.send(JSON.stringify({ jsonrpc: '2.0', id: 1, method: 'auth.login', params: { token: tok } }));
+    ws.onmessage = (msg) => {
+      const r = JSON.parse(msg.data);
+      if (r.id === 1) ws.send(JSON.stringify({ jsonrpc: '2.0', id: 2, method: m, params: p }));
+      if (r.id === 2) { ws.close(); resolve(r.error || r.result); }
+    };
+    setTimeout(() => resolve('no answer in 10 s'), 10000);
+  }), [token, method, params]);
+}
+
+test('the operator takes the rig lock; another console is locked out; manual device control', async () => {
+  const page = operator;
+  await page.fill('#lock-owner', 'ana');
+  await page.click('#lock-take');
+  await page.locator('#lock-holder').filter({ hasText: 'LOCKED BY ana (this console)' }).waitFor({ timeout: 10000 });
+  assert.match(await page.getAttribute('#lock-box', 'class'), /lock-mine/);
+  assert.equal(await page.isDisabled('#lock-release'), false);
+
+  // Manual control while idle, with the lock's key (else -32004 locked).
+  await page.selectOption('#manual-pattern', 'point');
+  await page.fill('#manual-led', '7');
+  await page.click('#manual-light-form button[type=submit]');
+  await page.locator('#manual-result').filter({ hasText: 'leds: point:7' }).waitFor({ timeout: 10000 });
+  await page.selectOption('#manual-polarizer-state', 'parallel');
+  await page.click('#manual-polarizer-form button[type=submit]');
+  await page.locator('#manual-result').filter({ hasText: 'polarizer: parallel' }).waitFor({ timeout: 10000 });
+  // A pattern the light refuses is shown in words.
+  await page.fill('#manual-led', '100000');
+  await page.click('#manual-light-form button[type=submit]');
+  await page.locator('#error-banner').filter({ hasText: 'unknown_pattern' }).waitFor({ timeout: 10000 });
+  await page.selectOption('#manual-pattern', 'dark');
+  await page.click('#manual-light-form button[type=submit]');
+  await page.locator('#manual-result').filter({ hasText: 'leds: dark' }).waitFor({ timeout: 10000 });
+  await snap(page, '02b-lock-and-manual-control');
+
+  // Another operator's console: the holder large, its controls off, and
+  // the daemon refuses a change without the key anyway.
+  const ctx = await browser.newContext({ viewport: { width: 1600, height: 1000 } });
+  const other = await ctx.newPage();
+  await login(other, OPERATOR_TOKEN);
+  await other.locator('#lock-holder').filter({ hasText: /^LOCKED BY ana$/ }).waitFor({ timeout: 15000 });
+  assert.match(await other.getAttribute('#lock-box', 'class'), /lock-other/);
+  assert.equal(await other.isDisabled('#lock-take'), true);
+  assert.equal(await other.isDisabled('#lock-release'), true);
+  const enabled = await other.evaluate(() => [...document.querySelectorAll('.ctl')].filter((e) => !e.disabled).map((e) => e.id || e.textContent));
+  assert.deepEqual(enabled, [], `controls usable while another holds the lock: ${enabled}`);
+  const refused = await rawCall(other, OPERATOR_TOKEN, 'devices.set', { id: 'polarizer', state: 'cross' });
+  assert.equal(refused.code, -32004, JSON.stringify(refused));
+  // Its event log starts before it connected: the lock taken, from events.history.
+  await other.locator('#event-log li.history', { hasText: 'lock.changed' }).first().waitFor({ timeout: 10000 });
+  await snap(other, '02c-locked-out');
+  await ctx.close();
+});
+
 // A take on the simulated rig can fail when the machine is loaded (a sim
 // camera renders each frame on the CPU; a frame later than its deadline is
 // re-shot up to sequencer.max_retries, then the take fails naming the camera).
@@ -165,6 +226,11 @@ test('open a session, capture an expression: 15 thumbnails arrive, then the QC v
   assert.equal(lat.length, 15);
   figures.thumbnailAfterShotCompletedMs = { median: median(lat), max: Math.max(...lat), all: lat.map((x) => Math.round(x)) };
   console.log(`shot thumbnail on screen after its shot.completed: median ${median(lat).toFixed(0)} ms, max ${Math.max(...lat).toFixed(0)} ms over 15 shots (target <= 300 ms)`);
+
+  // The session and the take ran under ana's lock (the page sent its key); release it.
+  await page.click('#lock-release');
+  await page.locator('#lock-holder').filter({ hasText: /^not locked$/ }).waitFor({ timeout: 10000 });
+  assert.equal(await page.evaluate(() => localStorage.getItem('polarig.lock')), null);
 });
 
 test('a queue with a hold shows the prompt large; continue runs the take', async () => {
@@ -210,22 +276,21 @@ test('a viewer sees the take and cannot start one', async () => {
   await page.locator('#take-title').filter({ hasText: takeIds.blink }).waitFor({ timeout: 15000 });
   await page.waitForFunction(() => document.querySelectorAll('#strip .shot.done img.thumb').length === 15, null, { timeout: 15000 });
   assert.equal(await page.isDisabled('#capture-form button[type=submit]'), true);
+  // The event log holds what happened before the viewer came (events.history),
+  // in seq order (newest first) and each event once.
+  await page.locator('#event-log li.history', { hasText: takeIds.smile }).first().waitFor({ timeout: 10000 });
+  const seqs = await page.evaluate(() => [...document.querySelectorAll('#event-log li')].map((li) => Number(li.dataset.seq)));
+  assert.ok(seqs.length > 30, `only ${seqs.length} events in the viewer's log`);
+  assert.deepEqual(seqs, [...seqs].sort((a, b) => b - a), 'the log is newest first');
+  assert.equal(new Set(seqs).size, seqs.length, 'an event is shown once');
+  assert.equal(await page.isDisabled('#lock-take'), true);
   const enabled = await page.evaluate(() => [...document.querySelectorAll('.ctl')].filter((e) => !e.disabled).map((e) => e.id || e.textContent));
   assert.deepEqual(enabled, [], `controls a viewer could use: ${enabled}`);
   // The take browser opens a take for a viewer too.
   await page.locator('#browse-takes button', { hasText: takeIds.smile }).click();
   await page.waitForFunction(() => document.querySelectorAll('#browse-detail img.thumb').length === 15, null, { timeout: 15000 });
   // And the server refuses a viewer's capture.start whatever the page does.
-  const refusal = await page.evaluate((token) => new Promise((resolve) => {
-    const ws = new WebSocket(`ws://${location.host}/rpc`);
-    ws.onopen = () => ws.send(JSON.stringify({ jsonrpc: '2.0', id: 1, method: 'auth.login', params: { token } }));
-    ws.onmessage = (m) => {
-      const msg = JSON.parse(m.data);
-      if (msg.id === 1) ws.send(JSON.stringify({ jsonrpc: '2.0', id: 2, method: 'capture.start', params: { expression: 'sneaky' } }));
-      if (msg.id === 2) { ws.close(); resolve(msg.error || msg.result); }
-    };
-    setTimeout(() => resolve('no answer in 10 s'), 10000);
-  }), VIEWER_TOKEN);
+  const refusal = await rawCall(page, VIEWER_TOKEN, 'capture.start', { expression: 'sneaky' });
   assert.equal(refusal.code, -32005, JSON.stringify(refusal));
   assert.equal(refusal.data.reason, 'read_only');
   await snap(page, '08-viewer');
@@ -304,5 +369,84 @@ test('the page says "disconnected" while polarigd restarts, then reconnects by i
   // Re-read after the restart: the session was closed by recovery.
   await page.locator('#session-current').filter({ hasText: 'No session open' }).waitFor({ timeout: 15000 });
   await page.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 10000 });
+  // The log says the daemon is a new run and shows that run's events once.
+  await page.locator('#event-log li.divider', { hasText: 'polarigd restarted' }).waitFor({ timeout: 10000 });
   await snap(page, '13-reconnected');
+});
+
+// The embedded rig's config with a calibration file, so its takes get
+// geometry (docs/reconstruction.md "Geometry"). The file holds the sim
+// cameras' own calibration (what they render with), not a solve of a
+// ChArUco take: this tests the console's mesh path, not the calibration
+// (tests/sim/geometry_accuracy_test.cpp measures that end to end).
+function writeCalibratedRig(dir) {
+  const rig = JSON.parse(fs.readFileSync(path.join(SOURCE_DIR, 'config/rig.sim.json'), 'utf8'));
+  const cameras = rig.devices.filter((d) => d.kind === 'camera').map((d) => {
+    const c = d.calibration;
+    return {
+      id: d.id, width: c.width, height: c.height, intrinsics: { fx: c.fx, fy: c.fy, cx: c.cx, cy: c.cy },
+      distortion: c.distortion || [0, 0, 0, 0, 0], rotation: c.rotation, translation: c.translation,
+    };
+  });
+  fs.writeFileSync(path.join(dir, 'calibration.json'), JSON.stringify({
+    format: 'polarig.calibration/1', id: 'browser-test:sim-cameras', created: new Date().toISOString(), cameras,
+  }, null, 2));
+  rig.calibration = 'calibration.json';
+  const file = path.join(dir, 'rig.calibrated.json');
+  fs.writeFileSync(file, JSON.stringify(rig, null, 2));
+  return file;
+}
+
+test('a calibrated rig: the geometry of its take is shown (preview, mesh.ply, the 3D view)', async () => {
+  const page = operator;
+  await daemon.stop();
+  await page.locator('#connection').filter({ hasText: 'DISCONNECTED' }).waitFor({ timeout: 15000 });
+  await daemon.restart(['--config', writeCalibratedRig(daemon.dir)]);
+  await page.locator('#connection').filter({ hasText: /^connected$/ }).waitFor({ timeout: 60000 });
+  await page.locator('#session-form button[type=submit]:not([disabled])').waitFor({ timeout: 15000 });
+  await page.fill('#session-subject', 'geo');
+  await page.click('#session-form button[type=submit]');
+  await page.locator('#session-current').filter({ hasText: 'geo' }).waitFor({ timeout: 15000 });
+  let takeId = null;
+  let previous = null;
+  for (let attempt = 1; attempt <= MAX_TAKE_ATTEMPTS && !takeId; attempt += 1) {
+    await page.locator('#capture-form button[type=submit]:not([disabled])').waitFor({ timeout: 15000 });
+    await page.fill('#capture-expression', 'neutral');
+    await page.click('#capture-form button[type=submit]');
+    const [id, status] = await takeEnd(page, 'neutral', previous, 60000);
+    previous = id;
+    if (status === 'complete') takeId = id;
+    else console.log(`calibrated take ${id} ended ${status} (machine load?); capturing again`);
+  }
+  assert.ok(takeId, `no complete calibrated take in ${MAX_TAKE_ATTEMPTS} attempts`);
+  const t0 = Date.now();
+  await page.locator('#qc-verdict').filter({ hasText: takeId }).filter({ hasText: /QC OK|RETAKE ADVISED/ }).waitFor({ timeout: 150000 });
+  figures.calibratedReconstructionSeconds = (Date.now() - t0) / 1000;
+  const mesh = page.locator('#qc-previews figure', { hasText: 'cam0 mesh' });
+  await mesh.waitFor({ timeout: 15000 });
+  await page.waitForFunction(() => [...document.querySelectorAll('#qc-previews figure')]
+    .some((f) => /cam0 mesh/.test(f.textContent) && f.querySelector('img') && f.querySelector('img').naturalWidth > 0), null, { timeout: 15000 });
+  const href = await mesh.locator('a', { hasText: 'mesh.ply' }).getAttribute('href');
+  assert.match(href, /recon\/geometry\/cam0\/mesh\.ply$/);
+  const ply = await page.evaluate(async (u) => {
+    const r = await fetch(u);
+    const b = new Uint8Array(await r.arrayBuffer());
+    return { status: r.status, head: new TextDecoder().decode(b.slice(0, 40)), bytes: b.length };
+  }, href);
+  assert.equal(ply.status, 200);
+  assert.match(ply.head, /^ply\nformat binary_little_endian/);
+  // The 3D view: mesh.ply parsed by console/mesh.js and drawn with WebGL.
+  await mesh.locator('button.mesh-3d').click();
+  const view = await page.waitForFunction(() => {
+    const c = document.querySelector('#qc-previews canvas.mesh-view[data-lit]');
+    if (c) return { vertices: Number(c.dataset.vertices), triangles: Number(c.dataset.triangles), lit: Number(c.dataset.lit) };
+    const bad = document.querySelector('#qc-previews .mesh-status.bad');
+    return bad ? { error: bad.textContent } : null;
+  }, null, { timeout: 60000 }).then((h) => h.jsonValue());
+  assert.equal(view.error, undefined, view.error);
+  assert.ok(view.vertices > 1000 && view.triangles > 1000, JSON.stringify(view));
+  assert.ok(view.lit > 0.02, `the mesh covers ${view.lit} of the 3D view`);
+  figures.meshView = view;
+  await snap(page, '14-geometry');
+  console.log(`calibrated take ${takeId}: geometry shown ${figures.calibratedReconstructionSeconds.toFixed(1)} s after the take ended; mesh.ply ${ply.bytes} bytes`);
 });

@@ -39,10 +39,11 @@ export async function startDaemon(binary) {
 
   // Starts polarigd (again, on the same port, storage and tokens) and waits
   // until its HTTP listener serves the console.
-  async function launch() {
+  // extraArgs: e.g. ['--config', FILE] for a rig other than the embedded one.
+  async function launch(extraArgs = []) {
     const log = fs.openSync(logPath, 'a');
     exited = null;
-    child = spawn(binary, args, { stdio: ['ignore', log, log] });
+    child = spawn(binary, [...args, ...extraArgs], { stdio: ['ignore', log, log] });
     fs.closeSync(log);
     child.on('exit', (code, signal) => { exited = { code, signal }; });
     const deadline = Date.now() + 30000;
