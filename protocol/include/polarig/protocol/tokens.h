@@ -1,5 +1,6 @@
 // The tokens file of PROTOCOL.md ("Roles and tokens"): lines `<role> <token>`,
-// role `operator` or `viewer`. Loaded once at start; looked up in constant
+// role `operator` or `viewer`. Loaded at start (and again by the server when
+// the file changes: ServerOptions::tokens_file); looked up in constant
 // time per token (every entry is compared, every byte of the longer string).
 // Tokens never appear in an error message or a log line.
 // Thread-safety: reentrant (a loaded table is immutable).
