@@ -964,13 +964,14 @@ json Core::history(const json& params) {
   }
   std::uint64_t after = 0;
   if (auto it = params.find("after_seq"); it != params.end()) {
-    if (!it->is_number_integer() || it->get<std::int64_t>() < 0)
+    // nlohmann parses a whole number >= 0 as unsigned (any size).
+    if (!it->is_number_unsigned())
       return bad("after_seq", "\"after_seq\" must be a whole number >= 0 (an event's seq).");
     after = it->get<std::uint64_t>();
   }
   std::size_t limit = std::max<std::size_t>(options_.event_history, 1);
   if (auto it = params.find("limit"); it != params.end()) {
-    if (!it->is_number_integer() || it->get<std::int64_t>() < 1)
+    if (!it->is_number_unsigned() || it->get<std::uint64_t>() < 1)
       return bad("limit", "\"limit\" must be a whole number >= 1.");
     limit = std::min<std::size_t>(limit, it->get<std::uint64_t>());
   }

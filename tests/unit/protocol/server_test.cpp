@@ -879,6 +879,11 @@ TEST_F(ServerTest, EventHistoryKeepsTheRecentEvents) {
   expectError(c->call(request(9, "events.history", {{"after_seq", -1}})), -32602, "wrong_type", 9);
   expectError(c->call(request(10, "events.history", {{"limit", 0}})), -32602, "wrong_type", 10);
   expectError(c->call(request(11, "events.history", {{"limit", "3"}})), -32602, "wrong_type", 11);
+  expectError(c->call(request(14, "events.history", {{"after_seq", 1.5}})), -32602, "wrong_type", 14);
+  // Numbers beyond int64 are whole numbers too: nothing after them, no limit cut.
+  r = c->call(json::parse(R"({"jsonrpc":"2.0","id":15,"method":"events.history",)"
+                          R"("params":{"after_seq":18446744073709551615,"limit":18446744073709551615}})"))["result"];
+  EXPECT_EQ(r["events"], json::array()) << r.dump();
   expectError(c->call(request(12, "events.history", {{"topics", "take."}})), -32602, "wrong_type", 12);
   auto u = c->call(request(13, "events.history", {{"since", 1}}));
   expectError(u, -32602, "unknown_field", 13);
