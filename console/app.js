@@ -352,6 +352,11 @@ function renderStatus() {
     renderHold();
   }
   renderSessionHead();
+  // The open session's details missing or of another session (a session.get
+  // that failed or raced an event): read them again, at most one at a time.
+  if (s.session && (!state.session || state.session.session_id !== s.session.session_id) && !sessionRefreshing && state.connected) {
+    refreshSession();
+  }
   renderControls();
   if (metrics.consoleReadyMs === null) metrics.consoleReadyMs = performance.now();
 }
@@ -821,15 +826,19 @@ async function refreshQueue() {
   } catch { /* next event */ }
 }
 
+let sessionRefreshing = false;
 async function refreshSession() {
   const s = state.status && state.status.session;
   if (!s) {
     state.session = null;
   } else {
+    sessionRefreshing = true;
     try {
       state.session = await rpc.call('session.get', {});
     } catch {
-      state.session = null;
+      state.session = null; // the status poll asks again (renderStatus)
+    } finally {
+      sessionRefreshing = false;
     }
   }
   renderSessionHead();

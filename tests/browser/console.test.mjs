@@ -87,6 +87,10 @@ test('an operator logs in and sees the rig; first paint measured on reload', asy
   // The console as an operator opens it again (token kept in the tab).
   await operator.reload();
   await operator.locator('#rig-state').filter({ hasText: /IDLE|FAULT/ }).waitFor({ timeout: 15000 });
+  // The paint entry is queued after the frame is drawn, which on a loaded
+  // machine can be later than the DOM holding the state: wait for it.
+  await operator.waitForFunction(() => performance.getEntriesByName('first-contentful-paint').length > 0, null, { timeout: 10000 })
+    .catch(() => {});
   const paint = await operator.evaluate(() => {
     const fcp = performance.getEntriesByName('first-contentful-paint')[0];
     return { firstContentfulPaintMs: fcp ? fcp.startTime : null, consoleReadyMs: window.polarigMetrics.consoleReadyMs };
