@@ -42,6 +42,7 @@ constexpr std::string_view kSubscribe = "events.subscribe";
 constexpr std::string_view kUnsubscribe = "events.unsubscribe";
 constexpr std::string_view kLogin = "auth.login";
 constexpr std::string_view kConnections = "rig.connections";
+constexpr std::string_view kHistory = "events.history";
 
 // A connection closed for a bad message gets this long to read its last
 // error before the socket is closed anyway.
@@ -206,6 +207,11 @@ class Core : public std::enable_shared_from_this<Core> {
     return it->second;
   }
   json connectionList() const;
+  // The token's role under the current tokens (re-read first if the tokens
+  // file changed). Any thread.
+  std::optional<Role> checkToken(std::string_view token);
+  // events.history {after_seq?, limit?, topics?}; {"error": ...} on bad params.
+  json history(const json& params);
 
   ServerOptions options_;
   // Before io_: handlers still queued when io_ is destroyed may hold slots.
@@ -250,11 +256,31 @@ class Core : public std::enable_shared_from_this<Core> {
   std::mutex events_mutex_;  // seq_, subscriptions_ and every Subscription
   std::uint64_t seq_ = 0;
   std::vector<std::shared_ptr<Subscription>> subscriptions_;
+  // The last options.event_history events' params (seq, time, type, fields),
+  // oldest first, for events.history: a page that connects mid-session.
+  std::deque<std::shared_ptr<const json>> history_;
+  // Random per daemon start: seq restarts at 1 with a new run, so a client
+  // holding an after_seq learns it belongs to another run.
+  const std::string run_id_;
 
   std::atomic<std::uint64_t> events_dropped_{0};
   std::atomic<std::uint64_t> slow_closed_{0};
   std::atomic<std::uint64_t> refused_{0};
   std::atomic<std::uint64_t> logins_failed_{0};
+  std::atomic<std::uint64_t> tokens_reloaded_{0};
+
+  // The tokens in force and the tokens file's identity when they were read.
+  struct FileStamp {
+    bool present = false;
+    dev_t dev = 0;
+    ino_t ino = 0;
+    off_t size = 0;
+    std::int64_t mtime_ns = 0;
+    bool operator==(const FileStamp&) const = default;
+  };
+  std::mutex tokens_mutex_;
+  std::shared_ptr<const Tokens> tokens_;  // guarded by tokens_mutex_
+  FileStamp tokens_stamp_;                // guarded by tokens_mutex_
 
  private:
   Status listenUnix();

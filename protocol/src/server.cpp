@@ -14,6 +14,7 @@
 #include <cerrno>
 #include <cstring>
 #include <filesystem>
+#include <random>
 #include <utility>
 
 #include <spdlog/spdlog.h>
@@ -287,6 +288,11 @@ void Connection::dispatch(const json& msg, const std::shared_ptr<ResponseSink>& 
     return answerResult(std::move(result));
   }
   if (method == kConnections) return answerResult({{"connections", core_.connectionList()}, {"you", id_}});
+  if (method == kHistory) {
+    json result = core_.history(*params);
+    if (result.contains("error")) return answerError(std::move(result["error"]));
+    return answerResult(std::move(result));
+  }
 
   auto m = core_.findMethod(method);
   if (!m)
@@ -343,8 +349,7 @@ void Connection::login(const json& id, bool has_id, const json& params, const st
     return answer(toRpcError(paramError("token", "missing", "auth.login needs {token}.")), {});
   if (!it->is_string())
     return answer(toRpcError(paramError("token", "wrong_type", "\"token\" must be a string.")), {});
-  const auto role = core_.options_.tokens ? core_.options_.tokens->check(it->get_ref<const std::string&>())
-                                          : std::nullopt;
+  const auto role = core_.checkToken(it->get_ref<const std::string&>());
   if (role) {
     role_ = *role;
     login_failures_ = 0;
@@ -535,7 +540,62 @@ void Connection::close(std::string_view why) {
 
 // ---- Core ------------------------------------------------------------------
 
-Core::Core(ServerOptions options) : options_(std::move(options)), accept_retry_(io_) {
+namespace {
+std::string randomRunId() {
+  std::random_device rd;
+  std::uniform_int_distribution<int> hex(0, 15);
+  std::string id(16, '0');
+  for (auto& c : id) c = "0123456789abcdef"[hex(rd)];
+  return id;
+}
+}  // namespace
+
+namespace {
+Core::FileStamp stampOf(const std::filesystem::path& file) {
+  struct stat st {};
+  Core::FileStamp s;
+  if (file.empty() || ::stat(file.c_str(), &st) != 0) return s;
+  s.present = true;
+  s.dev = st.st_dev;
+  s.ino = st.st_ino;
+  s.size = st.st_size;
+  s.mtime_ns = static_cast<std::int64_t>(st.st_mtim.tv_sec) * 1'000'000'000 + st.st_mtim.tv_nsec;
+  return s;
+}
+}  // namespace
+
+std::optional<Role> Core::checkToken(std::string_view token) {
+  std::shared_ptr<const Tokens> tokens;
+  {
+    std::lock_guard lock(tokens_mutex_);
+    if (!options_.tokens_file.empty()) {
+      const FileStamp now = stampOf(options_.tokens_file);
+      if (!(now == tokens_stamp_)) {
+        // Once per change: a refused file is not re-read until it changes again.
+        tokens_stamp_ = now;
+        const std::string file = options_.tokens_file.string();
+        if (!now.present) {
+          spdlog::warn("protocol: tokens file {} is gone; the tokens read before stay in force", file);
+        } else if (auto loaded = Tokens::load(options_.tokens_file); !loaded) {
+          spdlog::warn("protocol: tokens file {} changed but is not used: {}; the tokens read before stay in force",
+                       file, loaded.error().message);
+        } else {
+          tokens_ = std::make_shared<const Tokens>(std::move(loaded).value());
+          ++tokens_reloaded_;
+          spdlog::info("protocol: tokens file {} changed: re-read, {} tokens (connections keep their roles)", file,
+                       tokens_->size());
+        }
+      }
+    }
+    tokens = tokens_;
+  }
+  return tokens ? tokens->check(token) : std::nullopt;
+}
+
+Core::Core(ServerOptions options)
+    : options_(std::move(options)), accept_retry_(io_), run_id_(randomRunId()) {
+  tokens_ = options_.tokens;
+  tokens_stamp_ = stampOf(options_.tokens_file);
   options_.event_buffer = std::max<std::size_t>(options_.event_buffer, 1);
   options_.file_workers = std::max<std::size_t>(options_.file_workers, 1);
 }
@@ -855,18 +915,20 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   std::uint64_t seq = 0;
   {
     std::lock_guard lock(events_mutex_);
-    // seq, time and the queues move together, so every connection sees
-    // events in seq order.
+    // seq, time, the history and the queues move together, so every
+    // connection sees events in seq order and the history has no gaps.
     seq = ++seq_;
+    params["seq"] = seq;
+    params["time"] = isoUtc(std::chrono::system_clock::now());
+    params["time_ns"] = monotonicNs();
+    if (options_.event_history > 0) {
+      history_.push_back(std::make_shared<const json>(params));
+      while (history_.size() > options_.event_history) history_.pop_front();
+    }
     std::shared_ptr<const std::string> line;  // serialised once, only if someone listens
     for (auto& sub : subscriptions_) {
       if (!sub->matches(type)) continue;
-      if (!line) {
-        params["seq"] = seq;
-        params["time"] = isoUtc(std::chrono::system_clock::now());
-        params["time_ns"] = monotonicNs();
-        line = std::make_shared<const std::string>(toLine(event));
-      }
+      if (!line) line = std::make_shared<const std::string>(toLine(event));
       sub->queue.push_back({seq, line});
       while (sub->queue.size() > options_.event_buffer) {
         sub->last_dropped_seq = sub->queue.front().seq;
@@ -887,6 +949,62 @@ std::uint64_t Core::publish(const std::string& type, json fields) {
   return seq;
 }
 
+// {after_seq?: int >= 0, limit?: int >= 1, topics?: [prefix...]} ->
+// {events: [...], last_seq, oldest_seq, truncated}: the kept events after
+// after_seq that match the topics, the newest `limit` of them, oldest first.
+json Core::history(const json& params) {
+  auto bad = [](const char* field, const std::string& why) {
+    return json{{"error", rpcError(kInvalidParams, "wrong_type", why, {{"field", field}})}};
+  };
+  for (const auto& [key, value] : params.items()) {
+    if (key != "after_seq" && key != "limit" && key != "topics")
+      return json{{"error", rpcError(kInvalidParams, "unknown_field",
+                                     "events.history takes after_seq, limit and topics, not \"" + key + "\".",
+                                     {{"field", key}})}};
+  }
+  std::uint64_t after = 0;
+  if (auto it = params.find("after_seq"); it != params.end()) {
+    // nlohmann parses a whole number >= 0 as unsigned (any size).
+    if (!it->is_number_unsigned())
+      return bad("after_seq", "\"after_seq\" must be a whole number >= 0 (an event's seq).");
+    after = it->get<std::uint64_t>();
+  }
+  std::size_t limit = std::max<std::size_t>(options_.event_history, 1);
+  if (auto it = params.find("limit"); it != params.end()) {
+    if (!it->is_number_unsigned() || it->get<std::uint64_t>() < 1)
+      return bad("limit", "\"limit\" must be a whole number >= 1.");
+    limit = std::min<std::size_t>(limit, it->get<std::uint64_t>());
+  }
+  std::vector<std::string> topics;
+  if (!parseTopics(params, topics)) return topicsError();
+  if (!params.contains("topics")) topics.emplace_back();
+
+  std::vector<std::shared_ptr<const json>> picked;
+  std::uint64_t last = 0, oldest = 0;
+  {
+    std::lock_guard lock(events_mutex_);
+    last = seq_;
+    oldest = history_.empty() ? seq_ + 1 : (*history_.front())["seq"].get<std::uint64_t>();
+    // Newest first, so `limit` keeps the most recent; reversed below.
+    for (auto it = history_.rbegin(); it != history_.rend() && picked.size() < limit; ++it) {
+      const json& ev = **it;
+      if (ev["seq"].get<std::uint64_t>() <= after) break;
+      const auto& type = ev["type"].get_ref<const std::string&>();
+      if (std::any_of(topics.begin(), topics.end(), [&](const std::string& t) { return type.starts_with(t); }))
+        picked.push_back(*it);
+    }
+  }
+  json events = json::array();
+  for (auto it = picked.rbegin(); it != picked.rend(); ++it) events.push_back(**it);
+  // Something after after_seq is not in the answer: evicted from the ring
+  // (oldest > after + 1) or cut by limit.
+  const bool cut = picked.size() == limit && !picked.empty() &&
+                   (*picked.back())["seq"].get<std::uint64_t>() > after + 1;
+  const bool truncated = (after < last && oldest > after + 1) || cut;
+  return {{"events", std::move(events)}, {"last_seq", last}, {"oldest_seq", oldest}, {"truncated", truncated},
+          {"run_id", run_id_}};
+}
+
 }  // namespace detail
 
 // ---- Server ----------------------------------------------------------------
@@ -905,7 +1023,7 @@ void Server::addMethod(const std::string& name, Handler handler, bool mutating) 
 
 void Server::addMethod(const std::string& name, Handler handler, Access access) {
   if (name == detail::kSubscribe || name == detail::kUnsubscribe || name == detail::kLogin ||
-      name == detail::kConnections) {
+      name == detail::kConnections || name == detail::kHistory) {
     spdlog::warn("protocol: {} is built in; not replaced", name);
     return;
   }
@@ -928,7 +1046,7 @@ std::map<std::string, Access> Server::methodTable() const {
     std::lock_guard lock(impl_->methods_mutex_);
     for (const auto& [name, m] : impl_->methods_) out[name] = m.access;
   }
-  for (auto builtin : {detail::kSubscribe, detail::kUnsubscribe, detail::kLogin, detail::kConnections})
+  for (auto builtin : {detail::kSubscribe, detail::kUnsubscribe, detail::kLogin, detail::kConnections, detail::kHistory})
     out[std::string(builtin)] = Access::kRead;
   return out;
 }
@@ -960,6 +1078,7 @@ std::uint64_t Server::eventsDropped() const { return impl_->events_dropped_; }
 std::uint64_t Server::slowClientsClosed() const { return impl_->slow_closed_; }
 std::uint64_t Server::connectionsRefused() const { return impl_->refused_; }
 std::uint64_t Server::loginsFailed() const { return impl_->logins_failed_; }
+std::uint64_t Server::tokensReloaded() const { return impl_->tokens_reloaded_; }
 std::size_t Server::connections() const { return impl_->connection_count_; }
 const std::string& Server::socketPath() const { return impl_->options_.socket_path; }
 std::string Server::tcpAddress() const { return impl_->tcp_address_; }
