@@ -19,19 +19,28 @@ using Eigen::Vector3d;
 constexpr int kTexelsPerSquare = 100;  // chessboard edges fall on texel edges
 constexpr int kMarginTexels = kTexelsPerSquare / 2;
 
-// (rx, ry, rz) degrees, R = Rz Ry Rx; (tx, ty, tz) millimetres. Chosen so the
-// whole board (11 x 9 squares of 18 mm with its margin) stays at least 25 px
-// inside both cameras of config/rig.sim.json, with tilts toward and away from
-// each camera, rolls, and depths from -100 to +75 mm (focal length and
-// distortion need both).
+// (rx, ry, rz) degrees, R = Rz Ry Rx; (tx, ty, tz) millimetres. Chosen for
+// what a calibration needs to see over the embedded rig's narrow field
+// (+-10 x +-7.5 degrees at 1 m): tilts of 35-45 degrees about x, about y and
+// about both (the perspective foreshortening that pins the principal point
+// and the focal length; 30 degrees was too little: 1.3-3.4 px), boards
+// pushed into the frame's corners and edges (partly outside it: the
+// distortion needs corners at the frame's rim), and distances from 150 mm
+// farther to 250 mm nearer than the rig origin. Every tilt keeps the printed
+// face within about 55 degrees of both cameras' view, where the markers are
+// still found. The shipped protocol uses the first 20 (30 shots drop frames
+// on the loaded embedded rig); poses 20-29 are for longer protocols.
 constexpr double kPoses[][6] = {
-    {0, 0, 0, 0, 0, 0},          {25, 0, 0, 0, 10, 0},       {-25, 0, 0, 0, -10, 0},
-    {0, 28, 0, 15, 0, 0},        {0, -28, 0, -15, 0, 0},     {18, 20, 10, 21, 15, 24},
-    {-18, 20, -10, -26, 19, -22}, {18, -20, 15, 35, -25, -40}, {-18, -20, -15, -9, -6, 12},
-    {0, 0, 30, 0, 0, 4},         {10, -30, 0, 40, 0, -60},   {-30, 10, 5, 0, 35, 20},
-    {30, -10, -5, 0, -35, -20},  {15, 30, 20, -20, 5, 30},   {-15, -30, -20, 36, -9, -72},
-    {5, 5, -25, -2, 2, -2},      {-5, -5, 25, 2, -2, 2},     {22, -15, 8, -15, -22, 75},
-    {-22, 15, -8, 20, 30, -100}, {0, 20, -12, 45, 0, 9},
+    {0, 0, 0, 0, 0, 0},            {40, 0, 0, 0, 0, 0},           {-40, 0, 0, 0, 0, 0},
+    {0, 40, 0, 0, 0, 0},           {0, -40, 0, 0, 0, 0},          {30, 30, 10, -60, 40, 50},
+    {-30, 30, -10, 60, -40, 50},   {30, -30, 15, 60, 40, -50},    {-30, -30, -15, -60, -40, -50},
+    {0, 0, 30, 0, 0, 200},         {15, -15, 0, 0, 0, 250},       {-15, 15, -20, 0, 0, -150},
+    {25, -25, 5, -95, -70, 30},    {-25, -25, -5, 95, -70, 30},   {25, 25, -5, -95, 70, 30},
+    {-25, 25, 5, 95, 70, 30},      {0, 0, -10, -120, 0, 80},      {0, 0, 10, 120, 0, 80},
+    {20, 0, 0, 0, 110, 40},        {-20, 0, 0, 0, -110, 40},      {45, 10, 0, 0, 30, -80},
+    {-45, -10, 0, 0, -30, -80},    {10, 45, 20, 30, 0, 100},      {-10, -45, -20, -30, 0, 100},
+    {35, -20, -25, -40, 60, 150},  {-35, 20, 25, 40, -60, 150},   {30, 35, 0, 70, 70, -120},
+    {-30, -35, 0, -70, -70, -120}, {-20, 35, -15, -80, 50, 200},  {20, -35, 15, 80, -50, 200},
 };
 
 const std::map<std::string, int>& dictionaries() {

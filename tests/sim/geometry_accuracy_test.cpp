@@ -371,12 +371,12 @@ TEST_F(GeometryAccuracy, CalibratedFaceGeometryAgainstTheSimTruth) {
                 truth.dist[1]);
     figure(id + " RMS reprojection, px", rms, 0.3, 0.3);
     figure(id + " focal length error, %", f_err, 0.2, 0.2);
-    // k2 and k3 trade with the principal point over this +-10 deg field
-    // (the sim's board poses tilt at most 30 deg): 1.3-3.4 px measured.
-    figure(id + " principal point error, px", pp_err, 1.0, 5.0);
+    // The pose list tilts the board 40 deg about both axes and into the
+    // frame's corners, and k3 is held (too narrow a field to show r^6):
+    // 0.50 / 0.58 px and 0.012 / 0.014 deg measured.
+    figure(id + " principal point error, px", pp_err, 1.0, 1.0);
     figure(id + " camera centre error, mm", centre_mm, 0.5, 0.5);
-    // The orientation follows the principal point (2.4 px = 0.047 deg).
-    figure(id + " orientation error, deg", orient_deg, 0.05, 0.12);
+    figure(id + " orientation error, deg", orient_deg, 0.05, 0.05);
   }
 
   // 2. The face, on a rig naming the calibration: maps and geometry by the worker.

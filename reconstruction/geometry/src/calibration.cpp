@@ -244,6 +244,7 @@ Result<RigSolution> solveRig(const BoardSpec& spec, const std::vector<CameraView
     cv::Mat D;
     std::map<int, cv::Matx44d> board_to_cam;  // shot -> pose
     double rms = 0;
+    bool k3_fixed = false;
   };
   std::vector<PerCamera> per(static_cast<std::size_t>(ncam));
   for (int c = 0; c < ncam; ++c) {
@@ -268,10 +269,17 @@ Result<RigSolution> solveRig(const BoardSpec& spec, const std::vector<CameraView
     cv::Mat K, D;
     std::vector<cv::Mat> rvecs, tvecs;
     try {
+      // A first solve without k3 gives the focal length that decides whether
+      // the field is wide enough to fit k3 at all.
+      const cv::TermCriteria crit(cv::TermCriteria::COUNT + cv::TermCriteria::EPS, 100, 1e-12);
       pc.rms = cv::aruco::calibrateCameraCharuco(all_corners, all_ids, board, cv::Size(cv_.width, cv_.height), K, D,
-                                                 rvecs, tvecs, 0,
-                                                 cv::TermCriteria(cv::TermCriteria::COUNT + cv::TermCriteria::EPS, 100,
-                                                                  1e-12));
+                                                 rvecs, tvecs, cv::CALIB_FIX_K3, crit);
+      const double r_corner = std::hypot(cv_.width / 2.0, cv_.height / 2.0) /
+                              std::sqrt(K.at<double>(0, 0) * K.at<double>(1, 1));
+      pc.k3_fixed = r_corner < opt.min_radius_for_k3;
+      if (!pc.k3_fixed)
+        pc.rms = cv::aruco::calibrateCameraCharuco(all_corners, all_ids, board, cv::Size(cv_.width, cv_.height), K, D,
+                                                   rvecs, tvecs, cv::CALIB_USE_INTRINSIC_GUESS, crit);
     } catch (const cv::Exception& e) {
       return paramError("cameras", "calibration_failed", "camera " + cv_.id + ": calibrateCameraCharuco: " + e.what());
     }
@@ -440,6 +448,10 @@ Result<RigSolution> solveRig(const BoardSpec& spec, const std::vector<CameraView
     return cost;
   };
 
+  std::vector<int> fixed;  // parameters held at their start (a k3 the field cannot show)
+  for (int c = 0; c < ncam; ++c)
+    if (per[static_cast<std::size_t>(c)].k3_fixed) fixed.push_back(c * kCamParams + 14);
+
   RigSolution sol;
   Eigen::MatrixXd JtJ;
   Eigen::VectorXd Jtr;
@@ -449,7 +461,11 @@ Result<RigSolution> solveRig(const BoardSpec& spec, const std::vector<CameraView
     sol.iterations = it + 1;
     Eigen::MatrixXd A = JtJ;
     for (int i = 0; i < P; ++i) A(i, i) += lambda * std::max(JtJ(i, i), 1e-12);
-    const Eigen::VectorXd dx = A.ldlt().solve(-Jtr);
+    Eigen::VectorXd g = -Jtr;
+    for (int i : fixed) {  // held parameters: no step
+      A.row(i).setZero(), A.col(i).setZero(), A(i, i) = 1, g(i) = 0;
+    }
+    const Eigen::VectorXd dx = A.ldlt().solve(g);
     if (!dx.allFinite()) break;
     const Eigen::VectorXd xn = x + dx;
     const double cn = evaluate(xn, nullptr, nullptr, nullptr, nullptr);
@@ -488,6 +504,7 @@ Result<RigSolution> solveRig(const BoardSpec& spec, const std::vector<CameraView
     cc.rms_px = std::sqrt(cam_sq[static_cast<std::size_t>(c)] / std::max(1, cam_n[static_cast<std::size_t>(c)]));
     cc.single_rms_px = per[static_cast<std::size_t>(c)].rms;
     cc.views = static_cast<int>(per[static_cast<std::size_t>(c)].views.size());
+    cc.k3_fixed = per[static_cast<std::size_t>(c)].k3_fixed;
     cc.corners = cam_n[static_cast<std::size_t>(c)];
     sol.cameras.push_back(std::move(cc));
   }
@@ -505,6 +522,7 @@ json calibrationJson(const BoardSpec& board, int reference_shot, const RigSoluti
     json j = cameraToJson(c.model);
     j["rms_px"] = c.rms_px;
     j["views"] = c.views;
+    if (c.k3_fixed) j["k3_fixed"] = true;  // k3 held at 0: the field is too narrow to show it
     cams.push_back(std::move(j));
   }
   json out = {{"format", "polarig.calibration/1"}, {"board", boardToJson(board)}, {"reference_shot", reference_shot},

@@ -262,7 +262,7 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
 
     StereoOptions so = opt.stereo;
     so.threads = opt.threads;
-    auto stereo = stereoDepth(ref, other, ref_img.value(), other_img.value(), mask.value(), so);
+    auto stereo = stereoDepth(ref, other, ref_img.value(), other_img.value(), mask.value(), so, normals.value());
     if (!stereo) return std::move(stereo).error();
     if (auto e = cancelled()) return std::move(*e);
     RefineOptions ro = opt.refine;
@@ -322,7 +322,10 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
                    {"mask", "recon/" + ref.id + "/mask.png"}}},
                  {"parameters",
                   {{"stereo",
-                    {{"depth_range_m", so.depth_range_m}, {"block_size", so.block_size},
+                    {{"depth_range_m", so.depth_range_m}, {"block_mm", so.block_mm},
+                     {"block_size", stereo->info.value("block_size", so.block_size)},
+                     {"region_step_px", so.region_step_px}, {"region_min_fraction", so.region_min_fraction},
+                     {"max_view_angle_deg", so.max_view_angle_deg},
                      {"uniqueness_ratio", so.uniqueness_ratio}, {"lr_max_diff", so.lr_max_diff},
                      {"speckle_window", so.speckle_window}, {"subpixel_iterations", so.subpixel_iterations},
                      {"refine_window", so.refine_window}, {"outlier_px", so.outlier_px},

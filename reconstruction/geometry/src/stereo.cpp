@@ -79,10 +79,52 @@ void refineDisparity(const cv::Mat& L, const cv::Mat& R, cv::Mat& disp, const cv
   }
 }
 
+// Drops the small regions of a disparity map: valid pixels are joined to
+// their 4-neighbours whose disparity differs by at most `step`; a region of
+// fewer than `min_pixels` is cleared from `valid`. Returns the pixels dropped.
+std::size_t dropSmallRegions(const cv::Mat& disp, cv::Mat& valid, double step, std::size_t min_pixels) {
+  const int W = disp.cols, H = disp.rows;
+  std::vector<int> label(static_cast<std::size_t>(W) * H, -1);
+  std::vector<int> stack, members;
+  std::size_t dropped = 0;
+  int next = 0;
+  for (int y0 = 0; y0 < H; ++y0)
+    for (int x0 = 0; x0 < W; ++x0) {
+      const std::size_t k0 = static_cast<std::size_t>(y0) * W + x0;
+      if (!valid.at<std::uint8_t>(y0, x0) || label[k0] >= 0) continue;
+      members.clear();
+      stack.assign(1, static_cast<int>(k0));
+      label[k0] = next;
+      while (!stack.empty()) {
+        const int k = stack.back();
+        stack.pop_back();
+        members.push_back(k);
+        const int x = k % W, y = k / W;
+        const float d = disp.at<float>(y, x);
+        const int nx[4] = {x - 1, x + 1, x, x}, ny[4] = {y, y, y - 1, y + 1};
+        for (int i = 0; i < 4; ++i) {
+          if (nx[i] < 0 || ny[i] < 0 || nx[i] >= W || ny[i] >= H) continue;
+          const std::size_t kn = static_cast<std::size_t>(ny[i]) * W + nx[i];
+          if (label[kn] >= 0 || !valid.at<std::uint8_t>(ny[i], nx[i])) continue;
+          if (std::abs(disp.at<float>(ny[i], nx[i]) - d) > step) continue;
+          label[kn] = next;
+          stack.push_back(static_cast<int>(kn));
+        }
+      }
+      ++next;
+      if (members.size() < min_pixels) {
+        for (int k : members) valid.at<std::uint8_t>(k / W, k % W) = 0;
+        dropped += members.size();
+      }
+    }
+  return dropped;
+}
+
 }  // namespace
 
 Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& other, const cv::Mat& ref_image,
-                                 const cv::Mat& other_image, const cv::Mat& ref_mask, const StereoOptions& opt) {
+                                 const cv::Mat& other_image, const cv::Mat& ref_mask, const StereoOptions& opt,
+                                 const cv::Mat& ref_normals) {
   const auto t0 = std::chrono::steady_clock::now();
   for (const auto& [cam, img] : {std::pair{&ref, &ref_image}, {&other, &other_image}}) {
     if (img->cols != cam->width || img->rows != cam->height)
@@ -93,6 +135,8 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
     if (img->type() != CV_32FC1)
       return paramError("images", "bad_image", "camera " + cam->id + ": stereo wants a CV_32FC1 image");
   }
+  if (!ref_normals.empty() && (ref_normals.size() != ref_image.size() || ref_normals.type() != CV_32FC3))
+    return paramError("normals", "size_mismatch", "camera " + ref.id + ": the normal map differs from the image in size or type");
   StereoResult out;
   json& info = out.info;
   info["pair"] = {ref.id, other.id};
@@ -180,7 +224,11 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   cv::Mat L8, R8;
   Lf.convertTo(L8, CV_8U, 230);
   Rf.convertTo(R8, CV_8U, 230);
-  const int bs = opt.block_size | 1;
+  // The window from the pixel footprint on the subject (rig origin's depth).
+  const int bs = opt.block_size > 0
+                     ? (opt.block_size | 1)
+                     : (std::clamp(static_cast<int>(std::lround(opt.block_mm * 1e-3 * f / z0)), 3, 11) | 1);
+  info["block_size"] = bs;
   auto sgbm = cv::StereoSGBM::create(0, ndisp, bs, 8 * bs * bs, 32 * bs * bs, opt.lr_max_diff, 31,
                                      opt.uniqueness_ratio, opt.speckle_window, 2, cv::StereoSGBM::MODE_SGBM_3WAY);
   cv::Mat disp16;
@@ -207,6 +255,12 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
     valid &= keep;
   }
   info["outliers_rejected"] = outliers;
+  std::size_t region_dropped = 0;
+  if (opt.region_step_px > 0 && opt.region_min_fraction > 0) {
+    const auto min_px = static_cast<std::size_t>(opt.region_min_fraction * cv::countNonZero(valid));
+    region_dropped = dropSmallRegions(disp, valid, opt.region_step_px, std::max<std::size_t>(min_px, 1));
+  }
+  info["region_dropped"] = region_dropped;
   const double t_refine = msSince(t2);
 
   // Onto the reference's own grid: each pixel's ray into the rectified
@@ -214,7 +268,10 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   // agree to a pixel), depth along the rectified axis, back to camera z.
   const auto t3 = std::chrono::steady_clock::now();
   out.depth = cv::Mat(ref.height, ref.width, CV_32FC1, cv::Scalar(0));
-  std::size_t wanted = 0, got = 0;
+  std::size_t wanted = 0, got = 0, grazing = 0;
+  const bool check_view = !ref_normals.empty() && opt.max_view_angle_deg > 0 && opt.max_view_angle_deg < 90;
+  const double min_cos = std::cos(opt.max_view_angle_deg * M_PI / 180);
+  const cv::Vec3d c_ref = ref.centre(), c_other = other.centre();
   for (int y = box.y; y < box.y + box.height; ++y) {
     const cv::Vec2f* g = grid.ptr<cv::Vec2f>(y);
     float* dr = out.depth.ptr<float>(y);
@@ -239,10 +296,23 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
       const double zr = f * B / dd;
       const cv::Vec3d p = R1.t() * (r * (zr / r[2]));
       if (p[2] <= 0) continue;
+      if (check_view) {
+        const cv::Vec3f nm = ref_normals.at<cv::Vec3f>(y, x);  // (z, y, x)
+        const cv::Vec3d n(nm[2], nm[1], nm[0]);
+        if (cv::norm(n) > 0.5) {
+          const cv::Vec3d q = ref.R.t() * (p - ref.t);  // rig frame
+          const double nn = cv::norm(n);
+          if (n.dot(cv::normalize(c_ref - q)) < min_cos * nn || n.dot(cv::normalize(c_other - q)) < min_cos * nn) {
+            ++grazing;
+            continue;
+          }
+        }
+      }
       dr[x] = static_cast<float>(p[2]);
       ++got;
     }
   }
+  info["grazing_dropped"] = grazing;
   info["valid_fraction"] = wanted ? static_cast<double>(got) / static_cast<double>(wanted) : 0.0;
   info["timing_ms"] = {{"rectify", t_rect}, {"sgbm", t_sgbm}, {"subpixel", t_refine}, {"triangulate", msSince(t3)}};
   if (got == 0)

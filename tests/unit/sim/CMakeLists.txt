@@ -1,5 +1,5 @@
 # Unit tests of the sim module (fast: a few seconds in all).
-set(_sim_test_libs polarig_sim polarig_drivers polarig_common opencv_core opencv_imgcodecs opencv_imgproc opencv_calib3d opencv_aruco
+set(_sim_test_libs polarig_sim polarig_geometry polarig_drivers polarig_common opencv_core opencv_imgcodecs opencv_imgproc opencv_calib3d opencv_aruco
   Eigen3::Eigen)
 find_package(OpenEXR CONFIG QUIET)
 if(OpenEXR_FOUND)

@@ -24,11 +24,11 @@ struct BoardPose {
   Vec3 translation{0, 0, 0};                                 // metres
 };
 
-// Deterministic pose list: pose i of the first `count` (cycling after 20).
+// Deterministic pose list: pose i of the first `count` (cycling after 30).
 // Pose 0 is the identity: the board at the origin, facing +z, upright. The
-// others tilt it up to 30 degrees, roll it up to 25 and move it up to 10 cm,
-// each keeping the whole board (with its margin) in the frame of the embedded
-// sim rig's two cameras.
+// others tilt it up to 45 degrees about x, y or both, roll it up to 30, move
+// it into the corners of the embedded sim rig's frames (partly outside them)
+// and from 150 mm farther to 250 mm nearer (board.cpp says why).
 std::vector<BoardPose> boardPoses(int count);
 
 class BoardModel {

@@ -59,6 +59,7 @@ struct CameraCalibration {
   double single_rms_px = 0;  // calibrateCameraCharuco's own, before it
   int views = 0;             // shots whose board this camera used
   int corners = 0;
+  bool k3_fixed = false;     // k3 held at 0 (SolveOptions::min_radius_for_k3)
 };
 
 struct SolveOptions {
@@ -66,6 +67,12 @@ struct SolveOptions {
   int min_views = 4;       // per camera, for calibrateCameraCharuco
   int min_corners = 8;     // per view
   int max_iterations = 100;
+  // k3 (the r^6 term) is fitted only when the lens is wide enough to show
+  // it: when the frame's corner lies at a normalised radius below this
+  // (r = half-diagonal / focal length), k3 stays 0. Over a narrow field r^6
+  // is tiny (0.22 on the embedded rig: r^6 = 1e-4), so a free k3 only
+  // trades with k2 and the principal point (measured: 1.3-3.4 px off).
+  double min_radius_for_k3 = 0.3;
 };
 
 struct RigSolution {

@@ -27,8 +27,12 @@ struct StereoOptions {
   // Depths searched, metres along the reference camera's axis around the
   // rig origin's depth (the subject's head, SESSION_FORMAT.md).
   double depth_range_m = 0.15;
-  int block_size = 5;            // SGBM window, pixels (odd)
-  int uniqueness_ratio = 5;      // SGBM, percent
+  // SGBM window on the subject, millimetres: turned into pixels by the
+  // pixel footprint at the rig origin's depth (odd, 3-11). 1.6 mm spans a
+  // few of skin's freckle- and pore-scale features. block_size > 0 overrides.
+  double block_mm = 1.6;
+  int block_size = 0;            // SGBM window, pixels (odd); 0: from block_mm
+  int uniqueness_ratio = 10;     // SGBM, percent
   int lr_max_diff = 1;           // left-right check, pixels (SGBM disp12MaxDiff)
   int speckle_window = 100;      // SGBM speckle filter, pixels (0: off)
   int subpixel_iterations = 3;   // gradient refinement of SGBM's disparities on a window
@@ -36,6 +40,18 @@ struct StereoOptions {
   // A disparity further than this from the 5x5 median of its valid
   // neighbours is a mismatch and dropped (pixels; 0: off).
   double outlier_px = 1.0;
+  // Regions after the refinement: valid pixels joined where neighbouring
+  // disparities differ by at most region_step_px; a region smaller than
+  // region_min_fraction of all valid pixels is a mismatch cluster (a
+  // wrong match that is smooth in itself, which the per-pixel checks keep)
+  // and dropped. 0: off.
+  double region_step_px = 1.0;
+  double region_min_fraction = 0.01;
+  // Grazing views: with the reference's normal map, pixels whose measured
+  // normal is further than this from the direction to either camera are
+  // not matched (the two views foreshorten the skin too differently).
+  // Degrees; 0 or 90: off.
+  double max_view_angle_deg = 78;
   // Match on an image reduced by this (>= 1; 0: auto, so that at most 384
   // disparities are searched: 12 MP sensors match at about 3 MP).
   double downscale = 0;
@@ -52,8 +68,11 @@ struct StereoResult {
 // (CV_8UC1, optional) limits where depth is wanted. Errors: InvalidParams
 // naming the camera (sizes differ from the calibration, a zero baseline, no
 // overlap of the two views).
+// `ref_normals` (optional, CV_32FC3 (z, y, x) rig-frame unit normals as the
+// maps hold them) masks the grazing views (max_view_angle_deg).
 Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& other, const cv::Mat& ref_image,
-                                 const cv::Mat& other_image, const cv::Mat& ref_mask, const StereoOptions& options);
+                                 const cv::Mat& other_image, const cv::Mat& ref_mask, const StereoOptions& options,
+                                 const cv::Mat& ref_normals = cv::Mat());
 
 struct RefineOptions {
   // Weight of the position term against the normal term, lambda E_p +
