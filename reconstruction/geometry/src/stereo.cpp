@@ -221,14 +221,14 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
 
   // SGBM on 8-bit (what it takes), possibly on a reduced image.
   const auto t1 = std::chrono::steady_clock::now();
-  cv::Mat L8, R8;
-  Lf.convertTo(L8, CV_8U, 230);
-  Rf.convertTo(R8, CV_8U, 230);
   // The window from the pixel footprint on the subject (rig origin's depth).
   const int bs = opt.block_size > 0
                      ? (opt.block_size | 1)
                      : (std::clamp(static_cast<int>(std::lround(opt.block_mm * 1e-3 * f / z0)), 3, 11) | 1);
   info["block_size"] = bs;
+  cv::Mat L8, R8;
+  Lf.convertTo(L8, CV_8U, 230);
+  Rf.convertTo(R8, CV_8U, 230);
   auto sgbm = cv::StereoSGBM::create(0, ndisp, bs, 8 * bs * bs, 32 * bs * bs, opt.lr_max_diff, 31,
                                      opt.uniqueness_ratio, opt.speckle_window, 2, cv::StereoSGBM::MODE_SGBM_3WAY);
   cv::Mat disp16;
@@ -236,7 +236,9 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   cv::Mat disp, valid;
   disp16.convertTo(disp, CV_32F, 1.0 / 16);
   valid = disp16 >= 0;  // SGBM marks failures (incl. the left-right check) below minDisparity
-  valid &= L8 > 2;  // the reference's unlit or masked-out pixels
+  valid &= Lf > 0.01;  // the reference's unlit or masked-out pixels (1 % of its bright end)
+  info["sgbm_valid_px"] = cv::countNonZero(valid);
+  info["lit_px"] = cv::countNonZero(Lf > 0.01);
   const double t_sgbm = msSince(t1);
 
   const auto t2 = std::chrono::steady_clock::now();
