@@ -483,17 +483,18 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
                 "target <= 1.2)\n",
                 refined_deg, map_deg, refined_deg / map_deg);
 
-    // Stereo leaves holes and mismatch clusters at the grazing sides and
-    // beside the nose (docs/reconstruction.md "Geometry"): the RMS is theirs,
-    // the median and the share within 1 mm say what the matched skin gives.
+    // Stereo's mismatch clusters are dropped as small disparity regions
+    // (RMS 4.6 -> 0.33 mm); coverage stays at 59 %: SGBM leaves thin
+    // unmatched bands across the face (docs/reconstruction.md "Geometry").
+    // Guards beyond the measured figures, where the target is not met.
     figure("stereo coverage of the face both see", stereo_cov, 0.90, 0.50, false);
-    figure("stereo depth RMS, mm", se.rms_mm, 0.3, 8.0);
-    figure("stereo depth median |error|, mm", se.median_mm, NAN, 0.25);
-    figure("stereo depth within 1 mm, fraction", se.within_1mm, NAN, 0.9, false);
-    figure("refined depth RMS, mm", re.rms_mm, 0.1, 8.0);
-    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.15);
-    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 8.0);
-    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 6.0);
+    figure("stereo depth RMS, mm", se.rms_mm, 0.3, 0.6);
+    figure("stereo depth median |error|, mm", se.median_mm, NAN, 0.2);
+    figure("stereo depth within 1 mm, fraction", se.within_1mm, NAN, 0.97, false);
+    figure("refined depth RMS, mm", re.rms_mm, 0.1, 0.5);
+    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.13);
+    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 0.5);
+    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 4.5);
 
     const Ply ply = parsePly(gdir / "mesh.ply");
     ASSERT_TRUE(ply.ok) << ply.why;

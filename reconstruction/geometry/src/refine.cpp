@@ -230,7 +230,7 @@ Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo, 
     }
   // Compressed columns (the matrix is symmetric: column i = row i), entries
   // in increasing row order: up, left, self, right, down.
-  std::vector<int> outer(static_cast<std::size_t>(n) + 1), inner;
+  std::vector<int> outer(static_cast<std::size_t>(n) + 1), inner, diag_at(static_cast<std::size_t>(n), -1);
   std::vector<double> values;
   inner.reserve(static_cast<std::size_t>(n) * 5);
   values.reserve(static_cast<std::size_t>(n) * 5);
@@ -242,6 +242,7 @@ Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo, 
       auto add = [&](int j, double v) {
         if (j >= 0 && v != 0) inner.push_back(j), values.push_back(v);
       };
+      diag_at[static_cast<std::size_t>(i)] = static_cast<int>(values.size());  // the next add is the diagonal
       if (y > 0) {
         const int u = index[static_cast<std::size_t>(y - 1) * W + x];
         if (u >= 0) add(u, down[static_cast<std::size_t>(u)]);
@@ -255,23 +256,50 @@ Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo, 
       if (y + 1 < H) add(index[static_cast<std::size_t>(y + 1) * W + x], down[static_cast<std::size_t>(i)]);
     }
   outer[static_cast<std::size_t>(n)] = static_cast<int>(inner.size());
-  const Eigen::Map<const Eigen::SparseMatrix<double>> A(n, n, static_cast<Eigen::Index>(values.size()), outer.data(),
-                                                         inner.data(), values.data());
-  const Eigen::Map<const Eigen::VectorXd> b(rhs.data(), n);
+  // The matrix is symmetric, so its compressed columns read as compressed
+  // rows too: row-major is what Eigen's sparse-times-vector product runs
+  // in parallel (OpenMP) inside the conjugate gradient with Lower|Upper.
+  const Eigen::Map<const Eigen::SparseMatrix<double, Eigen::RowMajor>> A(
+      n, n, static_cast<Eigen::Index>(values.size()), outer.data(), inner.data(), values.data());
+  Eigen::Map<Eigen::VectorXd> b(rhs.data(), n);
   Eigen::VectorXd z0(n);
   for (int y = 0; y < H; ++y)
     for (int x = 0; x < W; ++x) {
       const int i = index[static_cast<std::size_t>(y) * W + x];
       if (i >= 0) z0(i) = stereo.at<float>(y, x);
     }
+  std::vector<double> pos_w(static_cast<std::size_t>(n), wp);  // each pixel's position weight
   const double t_build = msSince(t2);
 
   const auto t3 = std::chrono::steady_clock::now();
-  Eigen::ConjugateGradient<Eigen::SparseMatrix<double>, Eigen::Lower | Eigen::Upper> cg;
+#ifdef POLARIG_OPENMP
+  Eigen::setNbThreads(std::max(1, opt.threads));
+#endif
+  Eigen::ConjugateGradient<Eigen::SparseMatrix<double, Eigen::RowMajor>, Eigen::Lower | Eigen::Upper> cg;
   cg.setMaxIterations(opt.max_iterations);
   cg.setTolerance(opt.tolerance);
   cg.compute(A);
-  const Eigen::VectorXd z = cg.solveWithGuess(b, z0);
+  Eigen::VectorXd z = cg.solveWithGuess(b, z0);
+  int cg_iterations = static_cast<int>(cg.iterations());
+  // Robust rounds: Cauchy weights on the position term from the distance
+  // between each stereo depth and the solved surface, solved again from it.
+  std::size_t downweighted = 0;
+  const double c = opt.robust_mm * 1e-3;
+  for (int round = 0; round < opt.robust_rounds && c > 0 && z.allFinite(); ++round) {
+    downweighted = 0;
+    for (int i = 0; i < n; ++i) {
+      const double r = (z(i) - z0(i)) / c;
+      const double w = wp / (1 + r * r);
+      downweighted += r * r > 1;
+      const std::size_t k = static_cast<std::size_t>(diag_at[static_cast<std::size_t>(i)]);
+      values[k] += w - pos_w[static_cast<std::size_t>(i)];
+      b(i) += (w - pos_w[static_cast<std::size_t>(i)]) * z0(i);
+      pos_w[static_cast<std::size_t>(i)] = w;
+    }
+    cg.compute(A);
+    z = cg.solveWithGuess(b, z);
+    cg_iterations += static_cast<int>(cg.iterations());
+  }
   const double t_solve = msSince(t3);
   if (!z.allFinite()) return makeError(ErrorCode::Internal, "solver_failed", "camera " + cam.id + ": refinement diverged");
 
@@ -309,7 +337,9 @@ Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo, 
     }
   info["pixels"] = n;
   info["edges"] = edges;
-  info["iterations"] = static_cast<int>(cg.iterations());
+  info["iterations"] = cg_iterations;
+  info["robust_rounds"] = opt.robust_rounds;
+  info["robust_downweighted"] = downweighted;  // pixels further than robust_mm from the surface
   info["solver_error"] = cg.error();
   info["change_from_stereo_rms_mm"] = 1e3 * std::sqrt(dp / std::max(1, n));
   info["tangent_residual_rms_mm"] = {{"stereo", 1e3 * std::sqrt(en0 / std::max<std::size_t>(1, edges))},

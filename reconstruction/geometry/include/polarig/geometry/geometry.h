@@ -87,7 +87,15 @@ struct RefineOptions {
   double normal_lowpass_mm = 60;
   int max_iterations = 400;  // conjugate gradient
   double tolerance = 1e-7;   // relative residual
-  int threads = 2;
+  // Robust position term: after a first solve, each pixel's position
+  // weight becomes lambda / (1 + (r / robust_mm)^2) (Cauchy) with r its
+  // distance from the solved surface, and the system is solved again from
+  // the last solution, robust_rounds times: a stereo mismatch left by
+  // stereo's checks then no longer pulls the surface, the normals carry it.
+  // 0 rounds: plain least squares.
+  double robust_mm = 1.5;
+  int robust_rounds = 1;
+  int threads = 2;  // the conjugate gradient's sparse products (OpenMP, when built with it)
 };
 
 struct RefineResult {
