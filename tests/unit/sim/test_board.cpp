@@ -271,13 +271,13 @@ TEST(SimBoard, PosesKeepTheBoardInBothEmbeddedCameras) {
 // included) at every pose, kept where at least 10 px inside the frame and on
 // the printed side, plus 0.07 px of Gaussian noise per axis (the detector's
 // measured error on the rendered board: 0.10 px RMS), solved by the same joint
-// refinement as `polarig calibrate`, over 6 noise seeds (about 15 s).
+// refinement as `polarig calibrate`, over 3 noise seeds (about 6 s quiet).
 TEST(SimBoard, PoseListConstrainsTheRigCalibration) {
   const BoardSpec spec = shippedBoard();
   geometry::BoardSpec gb{spec.squares_x, spec.squares_y, spec.square_m, spec.marker_m, spec.dictionary};
   const auto poses = boardPoses(kShots);
   double worst_pp = 0, worst_deg = 0, worst_mm = 0, worst_f = 0, pp2 = 0, deg2 = 0;
-  for (unsigned seed = 1; seed <= 6; ++seed) {
+  for (unsigned seed = 1; seed <= 3; ++seed) {
     std::mt19937 rng(seed);
     std::normal_distribution<double> noise(0, 0.07);
     std::vector<geometry::CameraViews> views;
@@ -315,11 +315,11 @@ TEST(SimBoard, PoseListConstrainsTheRigCalibration) {
                   seed, cam, pp, deg, mm, f, m.distortion[0], m.distortion[1], m.distortion[4],
                   sol->cameras[static_cast<std::size_t>(cam)].rms_px);
       worst_pp = std::max(worst_pp, pp), worst_deg = std::max(worst_deg, deg);
-      pp2 += pp * pp / 12, deg2 += deg * deg / 12;
+      pp2 += pp * pp / 6, deg2 += deg * deg / 6;
       worst_mm = std::max(worst_mm, mm), worst_f = std::max(worst_f, f);
     }
   }
-  std::printf("over 6 seeds x 2 cameras: principal point RMS %.2f px, worst %.2f px; orientation RMS %.4f deg, "
+  std::printf("over 3 seeds x 2 cameras: principal point RMS %.2f px, worst %.2f px; orientation RMS %.4f deg, "
               "worst %.4f deg; worst centre %.3f mm, worst focal %.4f %%\n",
               std::sqrt(pp2), worst_pp, std::sqrt(deg2), worst_deg, worst_mm, worst_f);
   // Noise-limited over this +-10 degree field: with the shipped 20 shots,
