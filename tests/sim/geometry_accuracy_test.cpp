@@ -371,12 +371,12 @@ TEST_F(GeometryAccuracy, CalibratedFaceGeometryAgainstTheSimTruth) {
                 truth.dist[1]);
     figure(id + " RMS reprojection, px", rms, 0.3, 0.3);
     figure(id + " focal length error, %", f_err, 0.2, 0.2);
-    // k2 and k3 trade with the principal point over this +-10 deg field
-    // (the sim's board poses tilt at most 30 deg): 1.3-3.4 px measured.
-    figure(id + " principal point error, px", pp_err, 1.0, 5.0);
+    // The pose list tilts the board 40 deg about both axes and into the
+    // frame's corners, and k3 is held (too narrow a field to show r^6):
+    // 0.50 / 0.58 px and 0.012 / 0.014 deg measured.
+    figure(id + " principal point error, px", pp_err, 1.0, 1.0);
     figure(id + " camera centre error, mm", centre_mm, 0.5, 0.5);
-    // The orientation follows the principal point (2.4 px = 0.047 deg).
-    figure(id + " orientation error, deg", orient_deg, 0.05, 0.12);
+    figure(id + " orientation error, deg", orient_deg, 0.05, 0.05);
   }
 
   // 2. The face, on a rig naming the calibration: maps and geometry by the worker.
@@ -483,17 +483,18 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
                 "target <= 1.2)\n",
                 refined_deg, map_deg, refined_deg / map_deg);
 
-    // Stereo leaves holes and mismatch clusters at the grazing sides and
-    // beside the nose (docs/reconstruction.md "Geometry"): the RMS is theirs,
-    // the median and the share within 1 mm say what the matched skin gives.
+    // Stereo's mismatch clusters are dropped as small disparity regions
+    // (RMS 4.6 -> 0.33 mm); coverage stays at 59 %: SGBM leaves thin
+    // unmatched bands across the face (docs/reconstruction.md "Geometry").
+    // Guards beyond the measured figures, where the target is not met.
     figure("stereo coverage of the face both see", stereo_cov, 0.90, 0.50, false);
-    figure("stereo depth RMS, mm", se.rms_mm, 0.3, 8.0);
-    figure("stereo depth median |error|, mm", se.median_mm, NAN, 0.25);
-    figure("stereo depth within 1 mm, fraction", se.within_1mm, NAN, 0.9, false);
-    figure("refined depth RMS, mm", re.rms_mm, 0.1, 8.0);
-    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.15);
-    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 8.0);
-    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 6.0);
+    figure("stereo depth RMS, mm", se.rms_mm, 0.3, 0.6);
+    figure("stereo depth median |error|, mm", se.median_mm, NAN, 0.2);
+    figure("stereo depth within 1 mm, fraction", se.within_1mm, NAN, 0.97, false);
+    figure("refined depth RMS, mm", re.rms_mm, 0.1, 0.5);
+    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.13);
+    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 0.5);
+    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 4.5);
 
     const Ply ply = parsePly(gdir / "mesh.ply");
     ASSERT_TRUE(ply.ok) << ply.why;
