@@ -102,15 +102,25 @@ class SimCamera final : public drivers::CameraBackend {
       out = r.value();
       return {};
     };
+    // A sensor preset (params.sensor) sets the defaults of the sensor's keys;
+    // the camera's own keys still override them.
+    SensorParams sensor;
+    if (c.params.is_object() && c.params.contains("sensor")) {
+      const auto& v = c.params.at("sensor");
+      if (!v.is_string() || !sensorPreset(v.get<std::string>(), sensor))
+        return paramError(c.where + ".params.sensor", "bad_value",
+                          c.where + ": sensor must be \"machine-vision\" or \"stills-14bit\"");
+      sensor_preset_ = v.get<std::string>();
+    }
     double exposure_ms = 0, readout_ms = 0, t2e_ms = 0, bit_depth = 0, black = 0, gain = 0,
            seed = 0;
     const double t2e_default = c.timing.latency_ns > 0 ? nsToMs(c.timing.latency_ns) : 0.05;
     for (Status st : {get("exposure_ms", 5.0, exposure_ms), get("readout_ms", 10.0, readout_ms),
                       get("trigger_to_exposure_ms", t2e_default, t2e_ms),
-                      get("bit_depth", 12, bit_depth), get("black_level", 64, black),
+                      get("bit_depth", sensor.bit_depth, bit_depth), get("black_level", sensor.black_level, black),
                       get("gain", 1.0, gain), get("ambient", 0.01, ambient_),
-                      get("read_noise_dn", 2.0, read_noise_dn_),
-                      get("electrons_per_dn", 4.0, electrons_per_dn_), get("seed", 0, seed)})
+                      get("read_noise_dn", sensor.read_noise_dn, read_noise_dn_),
+                      get("electrons_per_dn", sensor.electrons_per_dn, electrons_per_dn_), get("seed", 0, seed)})
       if (!st) return st;
     if (bit_depth < 8 || bit_depth > 16 || std::floor(bit_depth) != bit_depth)
       return paramError(c.where + ".params.bit_depth", "bad_value", c.where + ": bit_depth must be 8..16");
@@ -185,6 +195,7 @@ class SimCamera final : public drivers::CameraBackend {
     return {{"model", "polarig sim camera"},
             {"render", mode_ == RenderMode::Physical ? "physical" : "test_pattern"},
             {"width", model_.calibration.width}, {"height", model_.calibration.height},
+            {"sensor", sensor_preset_},
             {"bit_depth", model_.bit_depth}, {"black_level", model_.black_level},
             {"exposure_ms", nsToMs(model_.exposure_ns)}, {"readout_ms", nsToMs(model_.readout_ns)},
             {"trigger_to_exposure_ms", nsToMs(model_.trigger_to_exposure_ns)},
@@ -622,9 +633,24 @@ class SimCamera final : public drivers::CameraBackend {
     const std::vector<int> exr{cv::IMWRITE_EXR_TYPE, cv::IMWRITE_EXR_TYPE_FLOAT};
     const std::string dir = "truth/" + id_ + "/";
     std::vector<drivers::Attachment> out;
-    const std::pair<const char*, const cv::Mat*> exrs[] = {
+    std::vector<std::pair<const char*, const cv::Mat*>> exrs = {
         {"normal.exr", &normal}, {"albedo_diffuse.exr", &albedo}, {"albedo_specular.exr", &specular},
         {"position.exr", &position}, {"depth.exr", &depth}};
+    // With skin: the diffuse response's own normal (normal.exr stays the
+    // surface's, which the specular sees) and the per-pixel Phong exponent.
+    cv::Mat normal_diffuse, exponent;
+    if (!v.dnx.empty()) {
+      normal_diffuse = cv::Mat(v.height, v.width, CV_32FC3, cv::Scalar::all(0));
+      exponent = cv::Mat(v.height, v.width, CV_32FC1, cv::Scalar::all(0));
+      for (std::size_t i = 0; i < v.size(); ++i) {
+        const int y = static_cast<int>(v.pixel[i] / static_cast<std::uint32_t>(v.width));
+        const int x = static_cast<int>(v.pixel[i] % static_cast<std::uint32_t>(v.width));
+        normal_diffuse.at<cv::Vec3f>(y, x) = cv::Vec3f(v.dnz[i], v.dny[i], v.dnx[i]);
+        exponent.at<float>(y, x) = v.exponent[i];
+      }
+      exrs.emplace_back("normal_diffuse.exr", &normal_diffuse);
+      exrs.emplace_back("specular_exponent.exr", &exponent);
+    }
     for (const auto& [name, mat] : exrs) {
       auto bytes = encode(".exr", *mat, exr);
       if (!bytes) return std::move(bytes).error();
@@ -646,6 +672,7 @@ class SimCamera final : public drivers::CameraBackend {
   double ambient_ = 0.01;
   double read_noise_dn_ = 2.0;
   double electrons_per_dn_ = 4.0;
+  std::string sensor_preset_ = "machine-vision";
   std::uint64_t seed_ = 0;
   drivers::Counters counters_;
   FaultSet faults_;

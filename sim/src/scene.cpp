@@ -55,6 +55,11 @@ std::uint64_t cellHash(std::int64_t x, std::int64_t y, std::int64_t z, std::uint
 }
 
 constexpr double kFreckleCell = 0.006;  // metres
+// Skin relief lives on this sphere of directions: a point p carries the
+// relief of q = kSkinSphere p/|p| (both shapes are star-shaped about the
+// origin), so the relief's scales are millimetres on a 90 mm sphere and stretch
+// with the head's radius and obliquity where the surface departs from it.
+constexpr double kSkinSphere = 0.09;
 
 // --- The face ---------------------------------------------------------------
 // A star-shaped surface around the origin: along each unit direction w the
@@ -146,14 +151,212 @@ HeadModel::HeadModel(const HeadParams& params, std::shared_ptr<const SurfaceDeta
   bumps_ = makeWaves<Wave>(rng, kBumps, 0.003, 0.04, slope, 0);
   albedo_waves_ = makeWaves<Wave>(rng, 6, 0.015, 0.08, 0, 1.0 / std::sqrt(6.0 / 2.0));
   specular_waves_ = makeWaves<Wave>(rng, 6, 0.01, 0.06, 0, 1.0 / std::sqrt(6.0 / 2.0));
+  if (params.skin.enabled) {
+    // A generator of its own: the default head's waves stay as they are.
+    const SkinParams& k = params.skin;
+    std::uint64_t skin_rng = params.seed * 0x9E3779B97F4A7C15ull + 0x5C1;
+    const int kWrinkles = 24;
+    wrinkles_ = makeWaves<Wave>(skin_rng, kWrinkles, k.wrinkle_min_mm * 1e-3, k.wrinkle_max_mm * 1e-3, 0,
+                                k.wrinkle_um * 1e-6 / std::sqrt(kWrinkles / 2.0));
+    skin_ks_waves_ = makeWaves<Wave>(skin_rng, 6, 0.008, 0.04, 0, 1.0 / std::sqrt(6.0 / 2.0));
+    skin_m_waves_ = makeWaves<Wave>(skin_rng, 6, 0.008, 0.04, 0, 1.0 / std::sqrt(6.0 / 2.0));
+    // Bound on the height (the ray refinement's bracket): every wave at its
+    // crest, and two pores of the deepest kind overlapping.
+    skin_fine_bound_m_ = 2 * 1.5 * k.pore_depth_um * 1e-6;
+    for (const auto& w : wrinkles_) skin_fine_bound_m_ += std::abs(w.amplitude);
+    skin_bound_m_ = skin_fine_bound_m_;
+    for (const auto& w : bumps_) skin_bound_m_ += std::abs(w.amplitude);
+  }
+}
+
+bool sensorPreset(const std::string& name, SensorParams& out) {
+  if (name == "machine-vision") {
+    out = SensorParams{};
+    return true;
+  }
+  if (name == "stills-14bit") {
+    // A full-frame stills camera at base ISO, of the class Digital Emily used
+    // (Canon 1D Mark III): 14 bit, about 65 000 e- full well at 4 e-/DN
+    // (today's machine-vision preset: 16 000), 2 DN (8 e-) read noise.
+    // Typical values for such a sensor, not a measured camera.
+    out = SensorParams{14, 512, 4, 2};
+    return true;
+  }
+  return false;
+}
+
+double HeadModel::baseField(const Vec3& point) const {
+  if (params_.shape == HeadShape::Face) return faceField(point);
+  const Vector3d p = toEigen(point);
+  const double len = p.norm();
+  if (len < 1e-9) return -1;
+  return len - 1.0 / (p / len).cwiseQuotient(toEigen(params_.semi_axes)).norm();
+}
+
+Vec3 HeadModel::baseFieldGradient(const Vec3& point) const {
+  constexpr double h = 1e-6;
+  Vec3 g{};
+  for (std::size_t a = 0; a < 3; ++a) {
+    Vec3 lo = point, hi = point;
+    lo[a] -= h;
+    hi[a] += h;
+    g[a] = (baseField(hi) - baseField(lo)) / (2 * h);
+  }
+  return g;
+}
+
+double HeadModel::skinHeight(const Vec3& point, bool blurred, double grad_q[3]) const {
+  const SkinParams& k = params_.skin;
+  const Vector3d p = toEigen(point);
+  const Vector3d q = kSkinSphere * p.normalized();
+  const double s = blurred ? k.subsurface_mm * 1e-3 : 0.0;
+  double h = 0;
+  Vector3d g = Vector3d::Zero();
+  // Waves: with skin the 3-40 mm bumps are displaced too (truth stays
+  // consistent); a Gaussian blur of sigma s scales each by exp(-k^2 s^2 / 2).
+  for (const auto* waves : {&bumps_, &wrinkles_})
+    for (const auto& w : *waves) {
+      const double k2 = w.kx * w.kx + w.ky * w.ky + w.kz * w.kz;
+      const double a = w.amplitude * (s > 0 ? std::exp(-0.5 * k2 * s * s) : 1.0);
+      const double arg = w.kx * q.x() + w.ky * q.y() + w.kz * q.z() + w.phase;
+      h += a * std::sin(arg);
+      if (grad_q) g += a * std::cos(arg) * Vector3d(w.kx, w.ky, w.kz);
+    }
+  // Pores: Gaussian dimples of sigma r, at most one per cell of a 3D grid of
+  // spacing S, kept where the cell's random point lies within S/2 of the
+  // reference sphere and moved radially onto it. Blurred: a 2D Gaussian of
+  // sigma s turns depth A, sigma r into depth A r^2 / (r^2 + s^2), sigma
+  // sqrt(r^2 + s^2). Cut at 3 sigma (1 % of the depth).
+  if (k.pore_depth_um > 0) {
+    const double S = k.pore_spacing_mm * 1e-3, r = k.pore_radius_mm * 1e-3;
+    const double se2 = r * r + s * s;
+    const double cut2 = 9 * se2;
+    const int reach = static_cast<int>(std::ceil(3 * std::sqrt(se2) / S));
+    const Vector3d cell = (q / S).array().floor();
+    for (int dz = -reach; dz <= reach; ++dz)
+      for (int dy = -reach; dy <= reach; ++dy)
+        for (int dx = -reach; dx <= reach; ++dx) {
+          const std::int64_t cx = static_cast<std::int64_t>(cell.x()) + dx, cy = static_cast<std::int64_t>(cell.y()) + dy,
+                             cz = static_cast<std::int64_t>(cell.z()) + dz;
+          // A cell whose every point is farther than S/2 from the sphere holds no pore.
+          const Vector3d mid = (Vector3d(static_cast<double>(cx), static_cast<double>(cy), static_cast<double>(cz)) +
+                                Vector3d::Constant(0.5)) * S;
+          if (std::abs(mid.norm() - kSkinSphere) > S * (0.5 + 0.8661)) continue;
+          std::uint64_t st = cellHash(cx, cy, cz, params_.seed ^ 0x9013E5);
+          const Vector3d c = Vector3d(cx + uniform01(st), cy + uniform01(st), cz + uniform01(st)) * S;
+          const double depth = k.pore_depth_um * 1e-6 * (0.5 + uniform01(st));
+          const double cn = c.norm();
+          if (std::abs(cn - kSkinSphere) >= S / 2) continue;
+          const Vector3d d = q - c * (kSkinSphere / cn);
+          const double d2 = d.squaredNorm();
+          if (d2 > cut2) continue;
+          const double a = depth * (r * r / se2) * std::exp(-0.5 * d2 / se2);
+          h -= a;
+          g += (a / se2) * d;
+        }
+  }
+  if (grad_q) {
+    grad_q[0] = g.x();
+    grad_q[1] = g.y();
+    grad_q[2] = g.z();
+  }
+  return h;
+}
+
+// The displaced surface G(p) = baseField(p) - height(p) = 0, met along the ray
+// near the shape's own hit at distance t0: from a point outside the relief's
+// bracket, steps of G / L (L bounds |grad G|, so no crossing is stepped over)
+// but at least a tenth of the finest feature, then bisection to 1e-10 m.
+bool HeadModel::refineSkinHit(const Vec3& origin, const Vec3& dir, double t0, Vec3& hit) const {
+  const SkinParams& k = params_.skin;
+  const Vector3d o = toEigen(origin), d = toEigen(dir).normalized();
+  double slope = 0;  // bound on |grad height| in p (q is at most ~1.3x p's scale here)
+  for (const auto* waves : {&bumps_, &wrinkles_})
+    for (const auto& w : *waves) slope += std::abs(w.amplitude) * std::sqrt(w.kx * w.kx + w.ky * w.ky + w.kz * w.kz);
+  slope += 2 * 1.5 * k.pore_depth_um * 1e-6 / (k.pore_radius_mm * 1e-3);
+  // |grad baseField| stays below ~1.3 on the ellipsoid, ~2.5 on the face;
+  // the relief's q-gradient maps to p's scaled by kSkinSphere / |p| < 1.3.
+  const double lip = (params_.shape == HeadShape::Face ? 2.5 : 1.3) + 1.3 * slope;
+  const double min_step = 0.1 * std::min(k.wrinkle_min_mm, k.pore_radius_mm) * 1e-3;
+  const Vector3d p0 = o + t0 * d;
+  const Vec3 g0 = baseFieldGradient({p0.x(), p0.y(), p0.z()});
+  const double rate = std::max(0.02, std::abs(g0[0] * d.x() + g0[1] * d.y() + g0[2] * d.z()));
+  auto G = [&](double t) {
+    const Vector3d p = o + t * d;
+    const Vec3 pv{p.x(), p.y(), p.z()};
+    return baseField(pv) - skinHeight(pv, false, nullptr);
+  };
+  // The bracket: the smooth 3-40 mm waves' height at the shape's hit, plus
+  // the fine relief's bound and a margin for the waves' change across it;
+  // if its start is not outside after all, the bound of every wave at once.
+  double hb = 0;
+  {
+    const Vector3d q = kSkinSphere * p0.normalized();
+    for (const auto& w : bumps_) hb += w.amplitude * std::sin(w.kx * q.x() + w.ky * q.y() + w.kz * q.z() + w.phase);
+  }
+  const double reach = skin_fine_bound_m_ + 2e-5 + 0.1 * (skin_bound_m_ - skin_fine_bound_m_);
+  // From t (outside) to t_end: the first crossing, or false.
+  auto march = [&](double t, double t_end) {
+    double gt = G(t);
+    if (gt <= 0) return false;
+    while (t < t_end) {
+      const double tn = t + std::max(gt / lip, min_step);
+      const double gn = G(tn);
+      if (gn <= 0) {
+        // Regula falsi with the Illinois weighting, to 1e-10 m.
+        double lo = t, hi = tn, glo = gt, ghi = gn;
+        int side = 0;
+        for (int i = 0; i < 60 && hi - lo > 1e-10; ++i) {
+          const double mid = glo > ghi ? lo + (hi - lo) * glo / (glo - ghi) : 0.5 * (lo + hi);
+          const double gm = G(mid);
+          if (gm > 0) {
+            lo = mid, glo = gm;
+            if (side == 1) ghi *= 0.5;
+            side = 1;
+          } else {
+            hi = mid, ghi = gm;
+            if (side == -1) glo *= 0.5;
+            side = -1;
+          }
+          if (std::abs(gm) < 1e-11) {
+            hi = mid;  // on the surface to far below a nanometre
+            break;
+          }
+        }
+        const Vector3d p = o + hi * d;
+        hit = {p.x(), p.y(), p.z()};
+        return true;
+      }
+      t = tn;
+      gt = gn;
+    }
+    return false;
+  };
+  if (march(std::max(0.0, t0 - (hb + reach) / rate), t0 + (reach - hb) / rate)) return true;
+  const double bracket = (skin_bound_m_ + 1e-5) / rate;
+  return march(std::max(0.0, t0 - bracket), t0 + bracket);
 }
 
 int HeadModel::supersample() const {
   if (params_.supersample > 0) return params_.supersample;
-  return params_.shape == HeadShape::Face ? 3 : 1;
+  // Skin relief has detail near the pixel scale: 3 x 3 rays integrate it
+  // (a point sample would alias it), as on the face.
+  return params_.shape == HeadShape::Face || params_.skin.enabled ? 3 : 1;
 }
 
 bool HeadModel::intersect(const Vec3& origin, const Vec3& dir, Vec3& hit) const {
+  if (params_.skin.enabled) {
+    // The shape's own hit, then the displaced surface near it.
+    Vec3 base;
+    if (!intersectShape(origin, dir, base)) return false;
+    const double t0 = std::sqrt((base[0] - origin[0]) * (base[0] - origin[0]) + (base[1] - origin[1]) * (base[1] - origin[1]) +
+                                (base[2] - origin[2]) * (base[2] - origin[2]));
+    return refineSkinHit(origin, dir, t0, hit);
+  }
+  return intersectShape(origin, dir, hit);
+}
+
+bool HeadModel::intersectShape(const Vec3& origin, const Vec3& dir, Vec3& hit) const {
   if (params_.shape == HeadShape::Face) {
     // March inside the bounding ellipsoid with steps of 0.35 f (never below
     // kFaceMinStep), then refine the sign change by bisection to 1e-10 m.
@@ -300,8 +503,44 @@ double HeadModel::albedoAt(const Vec3& point) const {
   return std::clamp(albedo, 0.3, 0.8);
 }
 
-SurfaceSample HeadModel::sample(const Vec3& point) const {
+SurfaceSample HeadModel::sample(const Vec3& point) const { return sample(point, true); }
+
+SurfaceSample HeadModel::sample(const Vec3& point, bool diffuse_normal) const {
   const Vector3d p = toEigen(point);
+  if (params_.skin.enabled) {
+    // The displaced surface's normal: the gradient of G = baseField - height,
+    // height(p) = h(kSkinSphere p/|p|), so grad_p = (kSkinSphere/|p|)(I - w w^T) grad_q.
+    const SkinParams& k = params_.skin;
+    const Vector3d gf = toEigen(baseFieldGradient(point));
+    const double len = p.norm();
+    const Vector3d w = p / len;
+    auto normalOf = [&](bool blurred) {
+      double gq[3];
+      skinHeight(point, blurred, gq);
+      Vector3d g(gq[0], gq[1], gq[2]);
+      g = (kSkinSphere / len) * (g - g.dot(w) * w);
+      return Vector3d(gf - g);
+    };
+    Vector3d n = normalOf(false);
+    const Vector3d nd =
+        k.subsurface_mm > 0 && diffuse_normal ? normalOf(true).normalized() : Vector3d(n.normalized());
+    if (detail_) {
+      const Vector3d n0 = n.normalized();
+      const Vector3d grad = toEigen(detail_->heightGradient(point));
+      n = n0 - (grad - grad.dot(n0) * n0);
+    }
+    n.normalize();
+    const Vector3d q = kSkinSphere * w;
+    auto unit = [&](const std::vector<Wave>& waves) { return 0.5 + 0.5 * std::tanh(waveSum(waves, q)); };
+    SurfaceSample out;
+    out.normal = {n.x(), n.y(), n.z()};
+    out.diffuse_normal = {nd.x(), nd.y(), nd.z()};
+    out.albedo = albedoAt(point);
+    out.specular = k.specular_albedo_min + (k.specular_albedo_max - k.specular_albedo_min) * unit(skin_ks_waves_);
+    out.exponent = std::exp(std::log(k.specular_exponent_min) +
+                            (std::log(k.specular_exponent_max) - std::log(k.specular_exponent_min)) * unit(skin_m_waves_));
+    return out;
+  }
   const Vector3d n0 = toEigen(shapeNormal(point));
   // Bump: n = normalize(n0 - tangential gradient of the height field).
   Vector3d grad = Vector3d::Zero();
@@ -315,6 +554,8 @@ SurfaceSample HeadModel::sample(const Vec3& point) const {
   out.normal = {n.x(), n.y(), n.z()};
   out.albedo = albedoAt(point);
   out.specular = std::clamp(0.125 + 0.075 * waveSum(specular_waves_, p), 0.05, 0.2);
+  out.diffuse_normal = out.normal;
+  out.exponent = params_.specular_exponent;
   return out;
 }
 
@@ -331,6 +572,7 @@ CameraView CameraView::build(const HeadModel& head, const drivers::CameraCalibra
   const LensModel lens{cal.distortion};
   const Vector3d c0 = centre;
   const int ss = head.supersample();
+  const bool skin = head.params().skin.enabled;
   // Rows interleaved over all cores (open() of a large camera), then concatenated.
   const int bands = std::clamp(static_cast<int>(std::thread::hardware_concurrency()), 1, 16);
   std::vector<CameraView> parts(static_cast<std::size_t>(bands));
@@ -353,8 +595,8 @@ CameraView CameraView::build(const HeadModel& head, const drivers::CameraCalibra
           // stretch the footprint; stereo sees each camera's own average).
           const Vector3d h(hit[0], hit[1], hit[2]);
           const Vector3d n0 = toEigen(head.shapeNormal(hit));
-          Vector3d n_sum = Vector3d::Zero();
-          double a_sum = 0, s_sum = 0;
+          Vector3d n_sum = Vector3d::Zero(), nd_sum = Vector3d::Zero();
+          double a_sum = 0, s_sum = 0, m_sum = 0;
           int count = 0;
           for (int j = 0; j < ss; ++j)
             for (int i = 0; i < ss; ++i) {
@@ -365,17 +607,24 @@ CameraView CameraView::build(const HeadModel& head, const drivers::CameraCalibra
               const double den = ds.dot(n0);
               if (den > -1e-9) continue;  // the tangent plane is edge-on to this ray
               const Vector3d q = c0 + ((h - c0).dot(n0) / den) * ds;
-              const SurfaceSample sub = head.sample({q.x(), q.y(), q.z()});
+              // The blurred relief is smooth at the pixel scale: its
+              // normal is the centre ray's (saves most of the cost).
+              const SurfaceSample sub = head.sample({q.x(), q.y(), q.z()}, false);
               n_sum += toEigen(sub.normal);
+              nd_sum += toEigen(sub.diffuse_normal);
               a_sum += sub.albedo;
               s_sum += sub.specular;
+              m_sum += sub.exponent;
               ++count;
             }
           if (count > 0) {
             n_sum.normalize();
+            nd_sum.normalize();
             s.normal = {n_sum.x(), n_sum.y(), n_sum.z()};
+            if (!skin || head.params().skin.subsurface_mm <= 0) s.diffuse_normal = {nd_sum.x(), nd_sum.y(), nd_sum.z()};
             s.albedo = a_sum / count;
             s.specular = s_sum / count;
+            s.exponent = m_sum / count;
           }
         }
         p.pixel.push_back(static_cast<std::uint32_t>(y * cal.width + x));
@@ -390,6 +639,12 @@ CameraView CameraView::build(const HeadModel& head, const drivers::CameraCalibra
         p.vz.push_back(static_cast<float>(-d.z()));
         p.albedo.push_back(static_cast<float>(s.albedo));
         p.specular.push_back(static_cast<float>(s.specular));
+        if (skin) {
+          p.dnx.push_back(static_cast<float>(s.diffuse_normal[0]));
+          p.dny.push_back(static_cast<float>(s.diffuse_normal[1]));
+          p.dnz.push_back(static_cast<float>(s.diffuse_normal[2]));
+          p.exponent.push_back(static_cast<float>(s.exponent));
+        }
       }
   };
   std::vector<std::thread> workers;
@@ -431,6 +686,12 @@ CameraView CameraView::build(const HeadModel& head, const drivers::CameraCalibra
   take(&CameraView::vz, v.vz);
   take(&CameraView::albedo, v.albedo);
   take(&CameraView::specular, v.specular);
+  if (skin) {
+    take(&CameraView::dnx, v.dnx);
+    take(&CameraView::dny, v.dny);
+    take(&CameraView::dnz, v.dnz);
+    take(&CameraView::exponent, v.exponent);
+  }
   return v;
 }
 
@@ -447,6 +708,9 @@ Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<
   out.diffuse.assign(n, 0.0f);
   out.specular.assign(n, 0.0f);
   const double m = head.specular_exponent;
+  // With skin the diffuse response sees its own (blurred) normal and every
+  // pixel has its own exponent.
+  const bool skin = !view.dnx.empty();
   if (pattern.kind == Pattern::Kind::Dark) return out;
 
   if (pattern.kind == Pattern::Kind::Point) {
@@ -461,11 +725,13 @@ Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<
     auto band = [&](int b) {
       for (std::size_t i = static_cast<std::size_t>(b); i < n; i += static_cast<std::size_t>(bands)) {
         const Vector3d nn(view.nx[i], view.ny[i], view.nz[i]);
+        const Vector3d nd = skin ? Vector3d(view.dnx[i], view.dny[i], view.dnz[i]) : nn;
+        const double mi = skin ? view.exponent[i] : m;
         const Vector3d v(view.vx[i], view.vy[i], view.vz[i]);
         const Vector3d r = 2 * nn.dot(v) * nn - v;
         if (model.occluded({view.px[i], view.py[i], view.pz[i]}, wl)) continue;
-        out.diffuse[i] = static_cast<float>(view.albedo[i] * std::max(0.0, nn.dot(w)) * k);
-        out.specular[i] = static_cast<float>(view.specular[i] * std::pow(std::max(0.0, r.dot(w)), m) * k);
+        out.diffuse[i] = static_cast<float>(view.albedo[i] * std::max(0.0, nd.dot(w)) * k);
+        out.specular[i] = static_cast<float>(view.specular[i] * std::pow(std::max(0.0, r.dot(w)), mi) * k);
       }
     };
     if (head.shape == HeadShape::Ellipsoid) {
@@ -487,12 +753,14 @@ Shading shade(const CameraView& view, const Pattern& pattern, const std::vector<
     a = 0.5;
     b[pattern.axis] = 0.5 * pattern.sign;
   }
-  const double c = (m + 1) / (m + 2);
+  const double c0 = (m + 1) / (m + 2);
   for (std::size_t i = 0; i < n; ++i) {
     const Vector3d nn(view.nx[i], view.ny[i], view.nz[i]);
+    const Vector3d nd = skin ? Vector3d(view.dnx[i], view.dny[i], view.dnz[i]) : nn;
+    const double c = skin ? (view.exponent[i] + 1.0) / (view.exponent[i] + 2.0) : c0;
     const Vector3d v(view.vx[i], view.vy[i], view.vz[i]);
     const Vector3d r = 2 * nn.dot(v) * nn - v;
-    out.diffuse[i] = static_cast<float>(view.albedo[i] * (a + (2.0 / 3.0) * b.dot(nn)));
+    out.diffuse[i] = static_cast<float>(view.albedo[i] * (a + (2.0 / 3.0) * b.dot(nd)));
     out.specular[i] = static_cast<float>(view.specular[i] * (a + c * b.dot(r)));
   }
   return out;

@@ -26,6 +26,61 @@ void addComponent(std::vector<LightComponent>& out, const Pattern& p, double w) 
   out.push_back({p, w});
 }
 
+// sim.head.skin: true (the defaults), false, or an object of SkinParams'
+// keys (README.md "Skin"); a key it does not know or a value out of range is
+// an error naming it (a misspelt key would otherwise render another head).
+SkinParams parseSkin(const nlohmann::json& j) {
+  SkinParams s;
+  if (j.is_boolean()) {
+    s.enabled = j.get<bool>();
+    return s;
+  }
+  if (!j.is_object()) throw std::invalid_argument("sim.head.skin must be true, false or an object");
+  s.enabled = true;
+  auto num = [&](const char* key, double& out, double lo, double hi) {
+    if (!j.contains(key)) return;
+    if (!j.at(key).is_number()) throw std::invalid_argument(std::string("sim.head.skin.") + key + " must be a number");
+    out = j.at(key).get<double>();
+    if (!(out >= lo && out <= hi))
+      throw std::invalid_argument(std::string("sim.head.skin.") + key + " must be in [" + std::to_string(lo) + ", " +
+                                  std::to_string(hi) + "]");
+  };
+  auto range = [&](const char* key, double& lo_out, double& hi_out, double lo, double hi) {
+    if (!j.contains(key)) return;
+    const auto& v = j.at(key);
+    if (!v.is_array() || v.size() != 2 || !v[0].is_number() || !v[1].is_number())
+      throw std::invalid_argument(std::string("sim.head.skin.") + key + " must be [min, max]");
+    const double a = v[0].get<double>(), b = v[1].get<double>();
+    if (!(a >= lo && b <= hi && a <= b))
+      throw std::invalid_argument(std::string("sim.head.skin.") + key + " must be [min, max] with min <= max within [" +
+                                  std::to_string(lo) + ", " + std::to_string(hi) + "]");
+    lo_out = a;
+    hi_out = b;
+  };
+  for (auto it = j.begin(); it != j.end(); ++it) {
+    static const char* const known[] = {"enabled", "wrinkle_um", "wrinkle_mm", "pore_depth_um", "pore_radius_mm",
+                                        "pore_spacing_mm", "subsurface_mm", "specular_albedo", "specular_exponent"};
+    if (std::find_if(std::begin(known), std::end(known), [&](const char* k) { return it.key() == k; }) ==
+        std::end(known))
+      throw std::invalid_argument("sim.head.skin." + it.key() + " is not a skin option");
+  }
+  if (j.contains("enabled")) {
+    if (!j.at("enabled").is_boolean()) throw std::invalid_argument("sim.head.skin.enabled must be a boolean");
+    s.enabled = j.at("enabled").get<bool>();
+  }
+  num("wrinkle_um", s.wrinkle_um, 0, 500);
+  range("wrinkle_mm", s.wrinkle_min_mm, s.wrinkle_max_mm, 0.05, 20);
+  num("pore_depth_um", s.pore_depth_um, 0, 500);
+  num("pore_radius_mm", s.pore_radius_mm, 0.02, 1);
+  num("pore_spacing_mm", s.pore_spacing_mm, 0.2, 10);
+  num("subsurface_mm", s.subsurface_mm, 0, 10);
+  range("specular_albedo", s.specular_albedo_min, s.specular_albedo_max, 0, 1);
+  range("specular_exponent", s.specular_exponent_min, s.specular_exponent_max, 1, 1000);
+  if (s.pore_radius_mm * 3 > s.pore_spacing_mm)
+    throw std::invalid_argument("sim.head.skin.pore_radius_mm must be at most a third of pore_spacing_mm");
+  return s;
+}
+
 }  // namespace
 
 World::World(Clock& clock, std::vector<Vec3> leds, const nlohmann::json& options)
@@ -45,6 +100,7 @@ World::World(Clock& clock, std::vector<Vec3> leds, const nlohmann::json& options
     head_.bump_deg = h.value("bump_deg", head_.bump_deg);
     head_.specular_exponent = h.value("specular_exponent", head_.specular_exponent);
     head_.point_scale = h.value("point_scale", head_.point_scale);
+    if (h.contains("skin")) head_.skin = parseSkin(h.at("skin"));
   }
   if (options.is_object()) head_.seed = options.value("seed", head_.seed);
 }

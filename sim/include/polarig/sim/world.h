@@ -25,6 +25,25 @@ namespace polarig::sim {
 // The head's macro shape: the plain ellipsoid, or a face on it (README.md).
 enum class HeadShape { Ellipsoid, Face };
 
+// Skin-scale detail of the head (options "head": {"skin": {...}}, README.md
+// "Skin"), off unless enabled: fine wrinkles and pores as a real displacement
+// of the surface, a subsurface blur of the diffuse response, and a varying
+// specular albedo and Phong exponent.
+struct SkinParams {
+  bool enabled = false;
+  double wrinkle_um = 15;                  // RMS height of the fine wrinkles, micrometres
+  double wrinkle_min_mm = 0.6;             // their wavelengths, log-uniform in [min, max]
+  double wrinkle_max_mm = 2.0;
+  double pore_depth_um = 40;               // depth of a pore (a Gaussian dimple), micrometres
+  double pore_radius_mm = 0.15;            // its Gaussian sigma
+  double pore_spacing_mm = 1.0;            // one pore per cell of this size on the reference sphere
+  double subsurface_mm = 0.5;              // Gaussian sigma of the diffuse response's blur (0: none)
+  double specular_albedo_min = 0.04;       // ks, varying over 8-40 mm
+  double specular_albedo_max = 0.2;
+  double specular_exponent_min = 15;       // Phong m, log-varying over 8-40 mm
+  double specular_exponent_max = 80;
+};
+
 // The procedural head and its material (options "head": {...}, see README.md).
 struct HeadParams {
   HeadShape shape = HeadShape::Ellipsoid;
@@ -34,6 +53,7 @@ struct HeadParams {
   double specular_exponent = 40.0;    // Phong lobe exponent m
   double point_scale = 1.0;           // k: a point:N LED's intensity vs the full sphere
   std::uint64_t seed = 1;             // surface detail, albedo and freckles
+  SkinParams skin;                    // off by default
 };
 
 // One pattern's share of what the lights emit at an instant.
