@@ -16,7 +16,9 @@ using nlohmann::json;
 // The family of widths, px. 0 (no filter) costs nothing; the wide end is
 // for nearly flat, dim takes (a 6 px Gaussian erases 1-2 mm relief at skin
 // resolution, and the estimate chooses it only where there is none).
-constexpr double kFamily[] = {0, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0};
+// The narrow end is dense: skin's specular detail can want 0.4-0.75 px,
+// where a Gaussian's neighbour taps change fastest.
+constexpr double kFamily[] = {0, 0.4, 0.5, 0.6, 0.75, 0.9, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0};
 // The local direction u and length L come from the family's widest
 // Gaussian (one pixel's own noise barely moves it). Measured: a 2 px smooth
 // instead chose narrower widths on flat takes (8-shot, 0.5 deg relief: 1.16x
@@ -25,8 +27,10 @@ constexpr int kTile = 48;               // evaluated core of a tile, px
 constexpr double kEvalPixels = 131072;  // about this many pixels are evaluated per map
 
 struct Sums {
-  std::vector<double> risk;  // per candidate: sum w (|P (y - f_s)|^2 + (2 h0 / m_s - 1) tr(P C))
-  double trace = 0;          // sum w tr(P C): the unfiltered risk
+  std::vector<double> risk;    // per candidate: sum w (|P (y - f_s)|^2 + (2 h0 / m_s - 1) tr(P C))
+  std::vector<double> select;  // per candidate: sum over tiles of pixels x RMS angle
+  double trace = 0;            // sum w tr(P C): the unfiltered risk
+  double select_trace = 0;
   double pixels = 0;
 };
 
@@ -96,6 +100,7 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
   auto work = [&](int t) {
     Sums& s = sums[static_cast<std::size_t>(t)];
     s.risk.assign(nc, 0.0);
+    s.select.assign(nc, 0.0);
     cv::Mat smooth, smooth_m, filtered, filtered_m, tile_m;
     for (std::size_t i; (i = next.fetch_add(1)) < tiles.size();) {
       const cv::Rect core = tiles[i];
@@ -118,6 +123,7 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
         double u[3], w, tr;
       };
       std::vector<Px> px;
+      double tile_trace = 0;
       for (int y = 0; y < core.height; ++y) {
         const std::uint8_t* mrow = mask.ptr<std::uint8_t>(core.y + y) + core.x;
         const float* sm = smooth.ptr<float>(inner.y + y) + 3 * inner.x;
@@ -139,11 +145,21 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
           }
           p.tr = tr + dark_var * (md[0] + md[1] + md[2] - quad(md, p.u));
           s.trace += p.w * p.tr;
+          tile_trace += p.w * p.tr;
           s.pixels += 1;
           px.push_back(p);
         }
       }
       if (px.empty()) continue;
+      // The width is chosen for the mean angle, which the rule is on, not
+      // the mean squared angle SURE estimates: each tile counts as its pixels
+      // times its RMS angle, sqrt of its own SURE (the tile's error is about
+      // homogeneous; across tiles the signal and the detail differ). With the
+      // squared angle, the tiles of most noise (low specular albedo, grazing
+      // views) decided for all.
+      const double n_tile = static_cast<double>(px.size());
+      auto tileTerm = [&](double sum) { return n_tile * std::sqrt(std::max(sum / n_tile, 0.0)); };
+      s.select_trace += tileTerm(tile_trace);
       for (std::size_t c = 1; c < nc; ++c) {
         const double sg = family[c];
         const int rc = kernelRadius(sg);
@@ -159,9 +175,11 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
           if (!(ms > 0)) continue;
           const double e[3] = {yv[2] - fv[2] / ms, yv[1] - fv[1] / ms, yv[0] - fv[0] / ms};
           const double along = e[0] * p.u[0] + e[1] * p.u[1] + e[2] * p.u[2];
-          acc += p.w * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - along * along + (2 * h0[c] / ms - 1) * p.tr);
+          const double pr = e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - along * along + (2 * h0[c] / ms - 1) * p.tr;
+          acc += p.w * pr;
         }
         s.risk[c] += acc;
+        s.select[c] += tileTerm(acc);
       }
     }
   };
@@ -172,12 +190,18 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
 
   Sums total;
   total.risk.assign(nc, 0.0);
+  total.select.assign(nc, 0.0);
   for (const Sums& s : sums) {
-    for (std::size_t c = 0; c < nc && c < s.risk.size(); ++c) total.risk[c] += s.risk[c];
+    for (std::size_t c = 0; c < nc && c < s.risk.size(); ++c) {
+      total.risk[c] += s.risk[c];
+      total.select[c] += s.select[c];
+    }
     total.trace += s.trace;
+    total.select_trace += s.select_trace;
     total.pixels += s.pixels;
   }
   total.risk[0] = total.trace;
+  total.select[0] = total.select_trace;
   WidthChoice out;
   json cands = json::array();
   if (total.pixels < 1) {
@@ -187,22 +211,37 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
     return out;
   }
   // Mean squared angle (radians^2) of the filtered vectors' direction.
-  std::vector<double> risk(nc);
+  std::vector<double> risk(nc), select(nc);
   for (std::size_t c = 0; c < nc; ++c) risk[c] = total.risk[c] / total.pixels;
-  const std::size_t best = static_cast<std::size_t>(std::min_element(risk.begin(), risk.end()) - risk.begin());
+  for (std::size_t c = 0; c < nc; ++c) select[c] = total.select[c] / total.pixels;
+  const std::size_t best = static_cast<std::size_t>(std::min_element(select.begin(), select.end()) - select.begin());
   double sigma = family[best];
   double best_risk = risk[best];
-  // A parabola through the minimum and its neighbours (uneven spacing).
+  // A parabola through the minimum and its neighbours, in the amount of
+  // smoothing t = 1 - h0(sigma) (h0 the centre tap) rather than in sigma:
+  // below about 0.75 px the kernel's neighbour taps, and the risk with them,
+  // change far from quadratically in sigma (a parabola in sigma through 0,
+  // 0.5, 0.75 put the minimum at 0.34 px, where the filter does nothing).
   if (best > 0 && best + 1 < nc) {
-    const double x0 = family[best - 1], x1 = family[best], x2 = family[best + 1];
-    const double y0 = risk[best - 1], y1 = risk[best], y2 = risk[best + 1];
+    auto amount = [&](std::size_t c) { return 1 - h0[c]; };
+    const double x0 = amount(best - 1), x1 = amount(best), x2 = amount(best + 1);
+    const double y0 = select[best - 1], y1 = select[best], y2 = select[best + 1];
     const double d01 = (y1 - y0) / (x1 - x0), d12 = (y2 - y1) / (x2 - x1);
     const double a = (d12 - d01) / (x2 - x0);
-    if (a > 0) {
+    if (a > 0 && x0 < x1 && x1 < x2) {
       const double b = d01 - a * (x0 + x1);
-      sigma = std::clamp(-b / (2 * a), x0, x2);
-      best_risk = std::max(0.0, y1 + d01 * (sigma - x1) + a * (sigma - x0) * (sigma - x1));
-      best_risk = std::min(best_risk, y1);
+      const double t = std::clamp(-b / (2 * a), x0, x2);
+      // The reported risk (mean squared angle) at t: its own parabola.
+      const double r0 = risk[best - 1], r1 = risk[best], r2 = risk[best + 1];
+      const double e01 = (r1 - r0) / (x1 - x0), e12 = (r2 - r1) / (x2 - x1);
+      best_risk = std::max(0.0, r1 + e01 * (t - x1) + (e12 - e01) / (x2 - x0) * (t - x0) * (t - x1));
+      // Back to sigma: 1 - h0 grows with sigma; bisection between the neighbours.
+      double lo = family[best - 1], hi = family[best + 1];
+      for (int i = 0; i < 40; ++i) {
+        const double mid = 0.5 * (lo + hi);
+        (1 - centreTap(mid) < t ? lo : hi) = mid;
+      }
+      sigma = 0.5 * (lo + hi);
     }
   }
   auto deg = [](double r2) { return std::sqrt(std::max(0.0, r2)) * 180.0 / M_PI; };

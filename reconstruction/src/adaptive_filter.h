@@ -17,7 +17,10 @@
 // for Gaussian noise independent between pixels. R is evaluated on tiles
 // spread over the valid region, every valid pixel of a tile (the mask's edge
 // too: there a wide filter mixes in the far side of a limb), for a family
-// of widths; the minimum, refined by a parabola, is the width.
+// of widths. The width minimises the sum over tiles of (pixels x the tile's
+// RMS angle, sqrt of its SURE): the mean angle, which the rule is on, rather
+// than the mean squared angle; the minimum, refined by a parabola in the
+// amount of smoothing 1 - h0(sigma), is the width.
 #pragma once
 
 #include <array>
