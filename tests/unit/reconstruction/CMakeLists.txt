@@ -14,6 +14,17 @@ polarig_add_test(reconstruction_filter_tests
   LIBS polarig_reconstruction polarig_sim opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json
   LABELS accuracy)
 
+# The same rule on the sim's skin head (issue 11: skin relief, subsurface
+# blur, varying specular albedo and exponent, both sensor presets).
+# One process for every case: the skin's ray cast (a few seconds per relief
+# level) is shared by the cases of that level, which separate processes
+# would each pay again.
+add_executable(reconstruction_skin_tests skin_accuracy_test.cpp)
+target_link_libraries(reconstruction_skin_tests PRIVATE polarig_reconstruction polarig_sim opencv_core opencv_imgproc
+  opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json GTest::gtest GTest::gtest_main polarig_warnings)
+add_test(NAME SkinAccuracy COMMAND reconstruction_skin_tests)
+set_tests_properties(SkinAccuracy PROPERTIES LABELS "accuracy" TIMEOUT 300)
+
 # End to end against the simulator through the real daemon (label sim,
 # RUN_SERIAL like tests/sim: it starts its own polarigd).
 add_executable(reconstruction_sim_tests sim_accuracy_test.cpp)

@@ -169,6 +169,7 @@ inline std::vector<ShotFrame> render(const CameraInfo& cam, const std::vector<Sh
 
 struct Score {
   double mean_deg = 0;
+  double rms_deg = 0;
   double max_deg = 0;
   std::size_t pixels = 0;
 };
@@ -178,7 +179,7 @@ struct Score {
 inline Score angularError(const cv::Mat& est, const cv::Mat& truth, const cv::Mat& mask_a, const cv::Mat& mask_b,
                           const cv::Mat& extra = cv::Mat()) {
   Score s;
-  double sum = 0;
+  double sum = 0, sum2 = 0;
   for (int y = 0; y < est.rows; ++y)
     for (int x = 0; x < est.cols; ++x) {
       if (!mask_a.at<std::uint8_t>(y, x) || !mask_b.at<std::uint8_t>(y, x)) continue;
@@ -189,10 +190,12 @@ inline Score angularError(const cv::Mat& est, const cv::Mat& truth, const cv::Ma
       const double c = std::clamp(static_cast<double>(a.dot(b)) / (na * nb), -1.0, 1.0);
       const double deg = std::acos(c) * 180 / M_PI;
       sum += deg;
+      sum2 += deg * deg;
       s.max_deg = std::max(s.max_deg, deg);
       ++s.pixels;
     }
   s.mean_deg = s.pixels ? sum / static_cast<double>(s.pixels) : 180;
+  s.rms_deg = s.pixels ? std::sqrt(sum2 / static_cast<double>(s.pixels)) : 180;
   return s;
 }
 
