@@ -6,7 +6,7 @@ if(OpenEXR_FOUND)
   list(APPEND _sim_test_libs OpenEXR::OpenEXR)
 endif()
 polarig_add_test(polarig_sim_tests
-  SOURCES test_world.cpp test_scene.cpp test_camera.cpp test_faults.cpp test_board.cpp
+  SOURCES test_world.cpp test_scene.cpp test_camera.cpp test_faults.cpp test_board.cpp test_skin.cpp
   LIBS ${_sim_test_libs})
 target_include_directories(polarig_sim_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
 target_include_directories(polarig_sim_tests SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
