@@ -20,9 +20,9 @@ std::string isoUtc(std::chrono::system_clock::time_point t) {
 }
 
 void Clock::sleepUntil(TimeNs deadline) {
-  std::mutex m;
-  std::condition_variable cv;
-  std::unique_lock<std::mutex> lock(m);
+  PiMutex m;
+  std::condition_variable_any cv;
+  std::unique_lock<PiMutex> lock(m);
   waitUntil(lock, cv, deadline, [] { return false; });
 }
 
@@ -37,7 +37,7 @@ SteadyClock& SteadyClock::instance() {
   return clock;
 }
 
-bool SteadyClock::waitUntil(std::unique_lock<std::mutex>& lock, std::condition_variable& cv,
+bool SteadyClock::waitUntil(std::unique_lock<PiMutex>& lock, std::condition_variable_any& cv,
                             TimeNs deadline, const std::function<bool()>& ready) {
   // The kernel wakes a sleeper tens to hundreds of microseconds late; sleep
   // until kSpin before the deadline, then spin (dropping the lock) for the rest.
@@ -64,7 +64,7 @@ TimeNs ManualClock::now() const {
   return now_;
 }
 
-bool ManualClock::waitUntil(std::unique_lock<std::mutex>& lock, std::condition_variable& cv,
+bool ManualClock::waitUntil(std::unique_lock<PiMutex>& lock, std::condition_variable_any& cv,
                             TimeNs deadline, const std::function<bool()>& ready) {
   {
     std::lock_guard<std::mutex> g(mutex_);

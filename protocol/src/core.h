@@ -30,6 +30,7 @@
 #pragma GCC diagnostic pop
 #include <nlohmann/json.hpp>
 
+#include "polarig/common/pi_mutex.h"
 #include "polarig/protocol/server.h"
 
 namespace polarig::protocol::detail {
@@ -253,7 +254,7 @@ class Core : public std::enable_shared_from_this<Core> {
   std::unordered_map<std::string, PeerFailures> login_failures_;  // at most kMaxTrackedPeers
 
   std::atomic<std::size_t> connection_count_{0};
-  std::mutex events_mutex_;  // seq_, subscriptions_ and every Subscription
+  PiMutex events_mutex_;  // seq_, subscriptions_ and every Subscription; the take thread publishes too
   std::uint64_t seq_ = 0;
   std::vector<std::shared_ptr<Subscription>> subscriptions_;
   // The last options.event_history events' params (seq, time, type, fields),

@@ -156,8 +156,8 @@ struct Sequencer::Impl {
   NullObserver null_observer;
 
   // Shared between threads, under mutex (cv wakes waits on frames and stops).
-  mutable std::mutex mutex;
-  std::condition_variable cv;
+  mutable PiMutex mutex;  // the frame inbox and take state: shared with delivery threads
+  std::condition_variable_any cv;
   bool started = false;
   bool accepting = false;  // a take collects frames
   StopRequest stop = StopRequest::None;
@@ -174,7 +174,7 @@ struct Sequencer::Impl {
   std::atomic<std::uint64_t> inbox_overflow{0};  // also counted as dropped by the shot that misses it
   std::atomic<std::uint64_t> shots_retaken{0};
   std::atomic<std::uint64_t> probe_frames{0};
-  mutable std::mutex counters_mutex;
+  mutable PiMutex counters_mutex;  // rig.status reads these on the I/O thread, at any rate
   std::vector<double> last_trigger_error_us;
 
   std::vector<drivers::Frame> drained;  // take thread's side of the inbox swap

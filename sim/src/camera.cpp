@@ -221,7 +221,7 @@ class SimCamera final : public drivers::CameraBackend {
     if (mode_ != RenderMode::Physical || !view_) return {};
     if (ctx.board) return prepareBoardTake(*ctx.board, static_cast<int>(ctx.patterns.size()));
     {
-      std::lock_guard<std::mutex> g(mutex_);
+      std::lock_guard<PiMutex> g(mutex_);
       board_.reset();  // the head is back on the stage
     }
     // Precompute every pattern of the take, so a shot costs a blend and noise.
@@ -250,7 +250,7 @@ class SimCamera final : public drivers::CameraBackend {
     if (faults_.disconnected()) return faults_.disconnectedError("start");
     if (!pool || pool->bufferBytes() < model_.frameBytes())
       return deviceError(id_, "bad_pool", id_ + ": frame buffers are smaller than a frame");
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     if (thread_.joinable())
       return makeError(ErrorCode::NotAllowed, "already_started", id_ + ": acquisition already running");
     sink_ = std::move(sink);
@@ -263,14 +263,14 @@ class SimCamera final : public drivers::CameraBackend {
 
   void stop() override {
     {
-      std::lock_guard<std::mutex> g(mutex_);
+      std::lock_guard<PiMutex> g(mutex_);
       if (!thread_.joinable()) return;
       stopping_ = true;
       running_ = false;
     }
     cv_.notify_all();
     thread_.join();
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     if (!pending_.empty()) counters_.add("frames_cancelled", pending_.size());
     pending_.clear();
     sink_ = nullptr;
@@ -310,7 +310,7 @@ class SimCamera final : public drivers::CameraBackend {
   static constexpr std::size_t kBoardRecord = 4096;  // pulses recorded per take, at most
 
   std::shared_ptr<const BoardTake> currentBoard() {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     return board_;
   }
 
@@ -319,7 +319,7 @@ class SimCamera final : public drivers::CameraBackend {
     const TimeNs t0 = SteadyClock::instance().now();
     std::shared_ptr<const BoardModel> model;
     {
-      std::lock_guard<std::mutex> g(mutex_);
+      std::lock_guard<PiMutex> g(mutex_);
       if (board_model_ && board_model_->spec().squares_x == spec.squares_x &&
           board_model_->spec().squares_y == spec.squares_y && board_model_->spec().square_m == spec.square_m &&
           board_model_->spec().marker_m == spec.marker_m && board_model_->spec().dictionary == spec.dictionary)
@@ -335,7 +335,7 @@ class SimCamera final : public drivers::CameraBackend {
     take->poses = boardPoses(std::max(1, shots));
     std::shared_ptr<const PixelCorners> corners;
     {
-      std::lock_guard<std::mutex> g(mutex_);
+      std::lock_guard<PiMutex> g(mutex_);
       corners = pixel_corners_;
     }
     if (!corners) corners = std::make_shared<const PixelCorners>(PixelCorners::build(model_.calibration));
@@ -344,7 +344,7 @@ class SimCamera final : public drivers::CameraBackend {
     take->first_pulse = world_->pulses();
     counters_.add("prepare_us_total",
                   static_cast<std::uint64_t>((SteadyClock::instance().now() - t0) / kMicrosecond));
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     board_model_ = model;
     pixel_corners_ = corners;
     board_ = std::move(take);
@@ -362,7 +362,7 @@ class SimCamera final : public drivers::CameraBackend {
                        {"translation", board.poses[i].translation}});
     nlohmann::json pulses = nlohmann::json::array();
     {
-      std::lock_guard<std::mutex> g(mutex_);
+      std::lock_guard<PiMutex> g(mutex_);
       for (const auto& [t, pose] : board_pulses_) pulses.push_back({{"trigger_time_ns", t}, {"pose", pose}});
     }
     const nlohmann::json truth = {
@@ -383,7 +383,7 @@ class SimCamera final : public drivers::CameraBackend {
 
   // On the firing thread: decide what becomes of this pulse.
   void onTrigger(TimeNs t) {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     if (faults_.disconnected()) {
       counters_.add("triggers_while_disconnected");
       return;
@@ -426,7 +426,7 @@ class SimCamera final : public drivers::CameraBackend {
   // The acquisition thread: deliver each pending shot when it is due.
   void run() {
     raiseRenderPriority();
-    std::unique_lock<std::mutex> lk(mutex_);
+    std::unique_lock<PiMutex> lk(mutex_);
     Clock& clock = world_->clock();
     while (!stopping_) {
       if (pending_.empty()) {
@@ -709,8 +709,8 @@ class SimCamera final : public drivers::CameraBackend {
   std::map<std::string, std::shared_ptr<const Shading>> cache_;
   std::vector<drivers::Attachment> attachments_;
 
-  std::mutex mutex_;
-  std::condition_variable cv_;
+  PiMutex mutex_;  // onTrigger runs on the take thread (SCHED_FIFO): no inversion
+  std::condition_variable_any cv_;
   bool running_ = false;
   bool stopping_ = false;
   TimeNs busy_until_ = std::numeric_limits<TimeNs>::min();

@@ -12,6 +12,7 @@
 #include <nlohmann/json.hpp>
 
 #include "polarig/common/clock.h"
+#include "polarig/common/pi_mutex.h"
 #include "polarig/common/result.h"
 #include "polarig/drivers/device.h"
 
@@ -33,7 +34,7 @@ class FaultSet {
       return paramError("fault", "unknown_fault",
                         "fault " + fault + " does not apply to a " + kind_);
     if (count < 0) return paramError("count", "bad_count", "fault count must be >= 0");
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     if (fault == "disconnect") {
       if (!disconnected_) applied("disconnect");
       disconnected_ = true;
@@ -81,7 +82,7 @@ class FaultSet {
 
   // True (and one fewer armed) when `fault` applies to this operation.
   bool consume(const std::string& fault) {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     auto it = armed_.find(fault);
     if (it == armed_.end() || it->second <= 0) return false;
     --it->second;
@@ -90,7 +91,7 @@ class FaultSet {
   }
 
   bool disconnected() const {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     return disconnected_ || inOutage();
   }
 
@@ -99,7 +100,7 @@ class FaultSet {
   }
 
   nlohmann::json armedJson() const {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     nlohmann::json j = nlohmann::json::object();
     for (const auto& [k, v] : armed_)
       if (v > 0) j[k] = v;
@@ -120,7 +121,7 @@ class FaultSet {
   std::string kind_;
   std::set<std::string> allowed_;
   drivers::Counters& counters_;
-  mutable std::mutex mutex_;
+  mutable PiMutex mutex_;  // consulted by the take thread at every device call
   std::map<std::string, int> armed_;
   bool disconnected_ = false;
   TimeNs outage_until_ns_ = 0;  // SteadyClock; 0: none

@@ -20,6 +20,7 @@
 #include <spdlog/spdlog.h>
 
 #include "polarig/common/files.h"
+#include "polarig/common/pi_mutex.h"
 
 namespace polarig::storage {
 
@@ -513,11 +514,11 @@ class RecorderState : public std::enable_shared_from_this<RecorderState> {
   void annotate(const json& fields);
   Status finish(const std::string& status, const json& fields);
   json manifest() const {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     return manifest_;
   }
   bool finished() const {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     return finished_;
   }
 
@@ -538,7 +539,7 @@ class RecorderState : public std::enable_shared_from_this<RecorderState> {
 
   void frameDone(std::uint64_t seq, std::size_t slot, WrittenFrame w);
   void collectReadyLocked();
-  void deliverLocked(std::unique_lock<std::mutex>& lk);
+  void deliverLocked(std::unique_lock<PiMutex>& lk);
   void mergeLocked(const json& fields, const char* what);
 
   FrameWriter& writer_;
@@ -547,8 +548,8 @@ class RecorderState : public std::enable_shared_from_this<RecorderState> {
   const fs::path dir_, session_dir_;
   const std::string ext_;
 
-  mutable std::mutex mutex_;
-  std::condition_variable cv_;
+  mutable PiMutex mutex_;  // the take thread adds shots under it (SCHED_FIFO)
+  std::condition_variable_any cv_;
   json manifest_;
   std::uint64_t next_seq_ = 0;
   std::map<std::uint64_t, Pending> pending_;  // by capture order
@@ -565,7 +566,7 @@ class RecorderState : public std::enable_shared_from_this<RecorderState> {
 };
 
 void RecorderState::addShot(TakeRecorder::ShotIn&& shot, TakeRecorder::ShotStored on_stored) {
-  std::unique_lock<std::mutex> lk(mutex_);
+  std::unique_lock<PiMutex> lk(mutex_);
   if (finishing_) {
     lk.unlock();
     Error e = makeError(ErrorCode::NotAllowed, "take_finished",
@@ -669,7 +670,7 @@ void RecorderState::addShot(TakeRecorder::ShotIn&& shot, TakeRecorder::ShotStore
 }
 
 void RecorderState::frameDone(std::uint64_t seq, std::size_t slot, WrittenFrame w) {
-  std::unique_lock<std::mutex> lk(mutex_);
+  std::unique_lock<PiMutex> lk(mutex_);
   auto it = pending_.find(seq);
   if (it == pending_.end()) return;  // cannot happen: a shot leaves only when all frames are done
   Pending& p = it->second;
@@ -720,7 +721,7 @@ void RecorderState::collectReadyLocked() {
 // One thread at a time writes take.json and then calls back, so callbacks
 // keep capture order and each comes after the manifest that names its shot.
 // The others only queue work for it and return to writing frames.
-void RecorderState::deliverLocked(std::unique_lock<std::mutex>& lk) {
+void RecorderState::deliverLocked(std::unique_lock<PiMutex>& lk) {
   if (delivering_) return;
   delivering_ = true;
   deliverer_ = std::this_thread::get_id();
@@ -776,7 +777,7 @@ void RecorderState::mergeLocked(const json& fields, const char* what) {
 }
 
 void RecorderState::annotate(const json& fields) {
-  std::lock_guard<std::mutex> g(mutex_);
+  std::lock_guard<PiMutex> g(mutex_);
   mergeLocked(fields, "annotate");
 }
 
@@ -785,7 +786,7 @@ Status RecorderState::addAttachment(const std::string& rel, const std::string& b
   if (!path) return std::move(path).error();
   if (Status st = makeDirectories(path->parent_path()); !st) return st;
   if (Status st = writeFileAtomic(*path, bytes, true); !st) return st;
-  std::lock_guard<std::mutex> g(mutex_);
+  std::lock_guard<PiMutex> g(mutex_);
   if (!manifest_.contains("attachments")) manifest_["attachments"] = json::array();
   const std::string file = path->lexically_relative(dir_).generic_string();
   json& list = manifest_["attachments"];
@@ -804,7 +805,7 @@ Status RecorderState::finish(const std::string& status, const json& fields) {
     return paramError("status", "invalid",
                       "take status \"" + status + "\" is not complete, failed, aborted or interrupted");
   }
-  std::unique_lock<std::mutex> lk(mutex_);
+  std::unique_lock<PiMutex> lk(mutex_);
   if (finishing_) {
     return makeError(ErrorCode::NotAllowed, "take_finished", "take " + take_id_ + " already finished");
   }
@@ -849,7 +850,7 @@ Status RecorderState::finish(const std::string& status, const json& fields) {
   json final_error;
   std::string final_status;
   {
-    std::lock_guard<std::mutex> g(mutex_);
+    std::lock_guard<PiMutex> g(mutex_);
     final_status = str(manifest_, "status");
     final_error = manifest_.contains("error") && manifest_["error"].is_object() ? manifest_["error"] : json();
   }

@@ -11,6 +11,8 @@
 #include <string>
 #include <chrono>
 
+#include "polarig/common/pi_mutex.h"
+
 namespace polarig {
 
 using TimeNs = std::int64_t;  // nanoseconds on CLOCK_MONOTONIC (or manual time)
@@ -33,7 +35,10 @@ class Clock {
 
   // Blocks on `cv` (whose mutex `lock` holds) until `ready()` is true or
   // now() >= deadline. Returns ready(). Spurious wake-ups are handled here.
-  virtual bool waitUntil(std::unique_lock<std::mutex>& lock, std::condition_variable& cv,
+  // The mutex is a PiMutex: whoever waits here may be the real-time take
+  // thread, and the threads that wake it (frame delivery, requests) run at
+  // normal priority, so the lock they share must not invert priorities.
+  virtual bool waitUntil(std::unique_lock<PiMutex>& lock, std::condition_variable_any& cv,
                          TimeNs deadline, const std::function<bool()>& ready) = 0;
 
   // Sleeps until `deadline` with no condition.
@@ -46,7 +51,7 @@ class Clock {
 class SteadyClock final : public Clock {
  public:
   TimeNs now() const override;
-  bool waitUntil(std::unique_lock<std::mutex>& lock, std::condition_variable& cv, TimeNs deadline,
+  bool waitUntil(std::unique_lock<PiMutex>& lock, std::condition_variable_any& cv, TimeNs deadline,
                  const std::function<bool()>& ready) override;
   static SteadyClock& instance();
 };
@@ -58,7 +63,7 @@ class ManualClock final : public Clock {
  public:
   explicit ManualClock(TimeNs start = 0, int real_time_guard_ms = 10'000);
   TimeNs now() const override;
-  bool waitUntil(std::unique_lock<std::mutex>& lock, std::condition_variable& cv, TimeNs deadline,
+  bool waitUntil(std::unique_lock<PiMutex>& lock, std::condition_variable_any& cv, TimeNs deadline,
                  const std::function<bool()>& ready) override;
   void advance(TimeNs delta);
   void set(TimeNs t);
@@ -72,7 +77,7 @@ class ManualClock final : public Clock {
   TimeNs now_;
   int guard_ms_;
   int waiters_ = 0;
-  std::set<std::condition_variable*> cvs_;
+  std::set<std::condition_variable_any*> cvs_;
 };
 
 }  // namespace polarig
