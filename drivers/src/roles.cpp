@@ -31,6 +31,10 @@ Status Camera::start(FrameSink sink) {
     const std::size_t bytes = backend_->model().frameBytes();
     if (bytes == 0) return deviceError(id(), "bad_config", id() + ": frame size is zero");
     pool_ = BufferPool::create(pool_frames_, bytes);
+    if (!pool_->locked())
+      spdlog::warn("{}: its {} frame buffers ({:.0f} MiB) could not be locked in RAM (RLIMIT_MEMLOCK, "
+                   "see `ulimit -l`); they can be paged out between takes and faulted in again mid-take",
+                   id(), pool_frames_, static_cast<double>(pool_frames_ * bytes) / (1 << 20));
   }
   // Count what arrives here, where every back end's frames pass.
   FrameSink counted = [this, sink = std::move(sink)](Frame&& f) {

@@ -1,3 +1,3 @@
 polarig_add_test(polarig_drivers_tests
-  SOURCES link_supervisor_test.cpp
+  SOURCES link_supervisor_test.cpp buffer_pool_test.cpp
   LIBS polarig_drivers)

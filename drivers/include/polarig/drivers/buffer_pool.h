@@ -2,6 +2,9 @@
 // frame is read out and hand it on inside the Frame; the buffer returns to the
 // pool when the last owner (normally the storage writer) lets go. Nothing is
 // allocated after construction, so peak frame memory is bounded by the pool.
+// The buffers are faulted in and locked in RAM at construction (mlock, best
+// effort: RLIMIT_MEMLOCK may refuse it, then they are only faulted in), so a
+// camera filling one mid-take never waits for the kernel to find a page.
 // Thread-safety: thread-safe.
 #pragma once
 
@@ -11,6 +14,8 @@
 #include <memory>
 #include <mutex>
 #include <vector>
+
+#include "polarig/common/pi_mutex.h"
 
 namespace polarig::drivers {
 
@@ -54,6 +59,9 @@ class BufferPool : public std::enable_shared_from_this<BufferPool> {
   std::size_t inUse() const;
   std::size_t peakInUse() const;
   std::uint64_t exhausted() const { return exhausted_.load(); }
+  // Whether mlock() held the buffers in RAM (false: RLIMIT_MEMLOCK refused).
+  bool locked() const { return locked_; }
+  ~BufferPool();
 
  private:
   friend class PooledBuffer;
@@ -63,7 +71,9 @@ class BufferPool : public std::enable_shared_from_this<BufferPool> {
   std::size_t count_;
   std::size_t buffer_bytes_;
   std::unique_ptr<std::uint8_t[]> storage_;
-  mutable std::mutex mutex_;
+  bool locked_ = false;
+  // Camera threads (some real-time) acquire, storage writers release.
+  mutable PiMutex mutex_;
   std::vector<std::uint8_t*> free_;
   std::size_t peak_ = 0;
   std::atomic<std::uint64_t> exhausted_{0};
