@@ -258,6 +258,7 @@ Result<Command> CaptureService::devicesList(const json&) {
           j["counters"]["buffers_peak"] = pool->peakInUse();
           j["counters"]["buffers_exhausted"] = pool->exhausted();
           j["info"]["buffer_pool_frames"] = pool->capacity();
+          j["info"]["buffers_locked"] = pool->locked();
         }
       }
       list.push_back(std::move(j));
