@@ -182,10 +182,12 @@ Result<json> CaptureService::rigInfo() const {
 Result<json> CaptureService::rigStatus() const {
   json status;
   std::shared_ptr<TakeRun> run;
+  std::size_t snapshot_hash = 0;
   {
     std::lock_guard<std::mutex> g(status_mutex_);
     status = status_;
     run = status_run_;
+    snapshot_hash = status_hash_;
   }
   if (run) status["take"]["shot"] = run->stored.load();
   json counters = json::object();
@@ -204,9 +206,19 @@ Result<json> CaptureService::rigStatus() const {
     const json recon = recon_->counters();  // a range-for would not keep a temporary alive
     for (const auto& [k, v] : recon.items()) counters[k] = v;
   }
+  // Derived from everything above, so it changes exactly when they do: the
+  // hash of the snapshot (taken when it changed), then the live values. No
+  // dump of the whole status per call: rig.status is polled at any rate.
+  std::size_t uid = snapshot_hash;
+  auto mix = [&uid](std::size_t h) { uid ^= h + 0x9e3779b97f4a7c15ULL + (uid << 6) + (uid >> 2); };
+  mix(std::hash<std::int64_t>{}(status["take"].is_object() ? status["take"].value("shot", std::int64_t{-1}) : -1));
+  for (const auto& [name, value] : counters.items()) {
+    mix(std::hash<std::string_view>{}(name));
+    mix(value.is_number_integer() ? std::hash<std::int64_t>{}(value.get<std::int64_t>())
+                                  : std::hash<std::string>{}(value.dump()));
+  }
   status["counters"] = std::move(counters);
-  // Derived from everything above, so it changes exactly when they do.
-  status["status_uid"] = std::to_string(std::hash<std::string>{}(status.dump()));
+  status["status_uid"] = std::to_string(uid);
   return status;
 }
 
@@ -222,8 +234,10 @@ void CaptureService::refreshStatusLocked() {
   const json flow = flow_.snapshot();
   json status = {{"state", flow.at("state")}, {"session", session}, {"take", take}, {"queue", flow.at("queue")}};
   if (auto owner = lock_.owner()) status["lock"] = {{"owner", *owner}};
+  const std::size_t hash = std::hash<std::string>{}(status.dump());
   std::lock_guard<std::mutex> g(status_mutex_);
   status_ = std::move(status);
+  status_hash_ = hash;
   status_run_ = current_;
 }
 

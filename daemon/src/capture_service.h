@@ -168,6 +168,7 @@ class CaptureService final : private FlowHost {
   // take's progress are read live (atomics) when it is asked for.
   mutable std::mutex status_mutex_;
   json status_;
+  std::size_t status_hash_ = 0;  // of status_.dump(), for status_uid
   std::shared_ptr<TakeRun> status_run_;
 
   // Fixed keys, made in the constructor: updated without mutex_.
