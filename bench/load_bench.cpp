@@ -15,7 +15,7 @@
 // plan's, from take.json), rig.status latency under load, and the daemon's
 // RSS before and after.
 //
-//   build/release/bin/load_bench [--takes N] [--ws-viewers N [--viewer-previews false]] [--daemon PATH] [--dir DIR]
+//   build/release/bin/load_bench [--takes N] [--ws-viewers N [--viewer-previews false]] [--daemon PATH] [--config RIG.json] [--dir DIR]
 //
 // Loopback only: a Unix socket (and with --ws-viewers a 127.0.0.1 HTTP port)
 // in a temporary directory.
@@ -451,6 +451,8 @@ int main(int argc, char** argv) {
   app.add_option("--viewer-previews", fetch_previews,
                  "whether the viewers fetch every frame's preview (true) or only read events (false)");
   app.add_option("--daemon", daemon, "the polarigd to measure");
+  std::string config;
+  app.add_option("--config", config, "the rig config polarigd runs (default: its embedded simulated rig)");
   app.add_option("--dir", dir, "socket and storage (same disk as a real session)");
   CLI11_PARSE(app, argc, argv);
   std::setvbuf(stdout, nullptr, _IOLBF, 0);
@@ -471,17 +473,18 @@ int main(int argc, char** argv) {
     std::ofstream(tokens) << "viewer " << viewer_token << "\n";
     fs::permissions(tokens, fs::perms::owner_read | fs::perms::owner_write, fs::perm_options::replace);
   }
+  std::vector<std::string> args = {daemon, "--socket", socket.string(), "--storage", (fs::path(dir) / "data").string(),
+                                   "--log-level", "warn"};
+  if (!config.empty()) args.insert(args.end(), {"--config", config});
+  if (ws_viewers > 0) args.insert(args.end(), {"--http", "127.0.0.1:0", "--tokens", tokens.string()});
+  std::vector<char*> argv_daemon;
+  for (auto& a : args) argv_daemon.push_back(a.data());
+  argv_daemon.push_back(nullptr);
   const pid_t pid = ::fork();
   if (pid == 0) {
     const int fd = ::open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
     if (fd >= 0) ::dup2(fd, 2), ::dup2(fd, 1);
-    const std::string storage = (fs::path(dir) / "data").string();
-    if (ws_viewers > 0)
-      ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
-              "--log-level", "warn", "--http", "127.0.0.1:0", "--tokens", tokens.c_str(), static_cast<char*>(nullptr));
-    else
-      ::execl(daemon.c_str(), daemon.c_str(), "--socket", socket.c_str(), "--storage", storage.c_str(),
-              "--log-level", "warn", static_cast<char*>(nullptr));
+    ::execv(daemon.c_str(), argv_daemon.data());
     _exit(127);
   }
   int fd = -1;
@@ -558,8 +561,8 @@ int main(int argc, char** argv) {
     auto status = ctl.call("rig.status", json::object(), 5);
 
     const auto& lat = load.latenciesUs();
-    std::printf("load benchmark: polarigd %s, embedded sim rig (2 sim cameras 1024x768), polarized-gradient-15\n",
-                daemon.c_str());
+    std::printf("load benchmark: polarigd %s, %s, polarized-gradient-15\n", daemon.c_str(),
+                config.empty() ? "embedded sim rig (2 sim cameras 1024x768)" : ("rig " + config).c_str());
     std::printf("machine: %s; load average at start %s\n", polarig::bench::machineLine().c_str(),
                 load_at_start.c_str());
     std::printf("takes per phase: %d; load: 32 connections polling rig.status back to back, "
