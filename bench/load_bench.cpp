@@ -9,13 +9,18 @@
 // With --ws-viewers N a phase in between attaches N WebSocket viewers
 // (polarigd --http on 127.0.0.1, viewer tokens), each subscribed to every
 // event and, like the console, fetching a 256-pixel JPEG preview of every
-// frame of each shot.completed over HTTP /files.
+// frame of each shot.completed over HTTP /files. With --paced-hz H a last
+// phase runs the same 64 clients with each poller sending rig.status H times
+// a second (what a monitor does) instead of back to back: 32 back-to-back
+// pollers measure the daemon's throughput, whose queueing alone (Little's
+// law: 32 / answers per second) sets their latency; paced pollers measure
+// how long one answer takes while a take runs.
 // Reports, per phase, the take's actual/planned time (from take.json timing),
 // the largest shot slip (a shot's trigger offset from take start minus the
 // plan's, from take.json), rig.status latency under load, and the daemon's
 // RSS before and after.
 //
-//   build/release/bin/load_bench [--takes N] [--ws-viewers N [--viewer-previews false]] [--daemon PATH] [--config RIG.json] [--dir DIR]
+//   build/release/bin/load_bench [--takes N] [--ws-viewers N [--viewer-previews false]] [--paced-hz HZ] [--daemon PATH] [--config RIG.json] [--dir DIR]
 //
 // Loopback only: a Unix socket (and with --ws-viewers a 127.0.0.1 HTTP port)
 // in a temporary directory.
@@ -143,7 +148,11 @@ class Control {
 // competing with the daemon for the two cores' scheduler.
 class Load {
  public:
-  Load(const fs::path& socket, int pollers, int readers, int deaf) {
+  // poll_interval zero: each poller sends its next rig.status as soon as the
+  // last is answered (the load); otherwise once per interval.
+  Load(const fs::path& socket, int pollers, int readers, int deaf,
+       Clock::duration poll_interval = Clock::duration::zero())
+      : interval_(poll_interval) {
     for (int i = 0; i < pollers; ++i) poll_fds_.push_back(connectUnix(socket));
     for (int i = 0; i < readers + deaf; ++i) {
       const int fd = connectUnix(socket);
@@ -183,26 +192,47 @@ class Load {
  private:
   void runPollers(Clock::time_point until) {
     const std::string line = request(7, "rig.status");
-    std::vector<std::string> in(poll_fds_.size());
-    std::vector<Clock::time_point> sent(poll_fds_.size());
+    const std::size_t n = poll_fds_.size();
+    std::vector<std::string> in(n);
+    std::vector<Clock::time_point> sent(n), due(n);
+    std::vector<bool> waiting(n, true);  // a request is out on this connection
     std::vector<pollfd> pfds;
-    for (std::size_t i = 0; i < poll_fds_.size(); ++i) {
+    for (std::size_t i = 0; i < n; ++i) {
       sent[i] = Clock::now();
       sendAll(poll_fds_[i], line);
       pfds.push_back({poll_fds_[i], POLLIN, 0});
     }
     char buf[65536];
     while (!stop_ && Clock::now() < until) {
-      if (::poll(pfds.data(), pfds.size(), 100) <= 0) continue;
-      for (std::size_t i = 0; i < pfds.size(); ++i) {
+      // Paced pollers: send each one whose time has come, and sleep no
+      // longer than until the next one is due.
+      auto wake = Clock::now() + std::chrono::milliseconds(100);
+      if (interval_.count() > 0) {
+        const auto now = Clock::now();
+        for (std::size_t i = 0; i < n; ++i) {
+          if (waiting[i] || pfds[i].fd < 0) continue;
+          if (due[i] <= now) {
+            sent[i] = now;
+            waiting[i] = true;
+            sendAll(pfds[i].fd, line);
+          } else {
+            wake = std::min(wake, due[i]);
+          }
+        }
+      }
+      const auto left = std::max<Clock::duration>(wake - Clock::now(), Clock::duration::zero());
+      const timespec ts{static_cast<time_t>(std::chrono::duration_cast<std::chrono::seconds>(left).count()),
+                        static_cast<long>((left % std::chrono::seconds(1)).count())};
+      if (::ppoll(pfds.data(), pfds.size(), &ts, nullptr) <= 0) continue;
+      for (std::size_t i = 0; i < n; ++i) {
         if (!(pfds[i].revents & POLLIN)) continue;
-        const ssize_t n = ::recv(pfds[i].fd, buf, sizeof buf, MSG_DONTWAIT);
-        if (n <= 0) {
+        const ssize_t got = ::recv(pfds[i].fd, buf, sizeof buf, MSG_DONTWAIT);
+        if (got <= 0) {
           pfds[i].fd = -1;  // closed: stop polling it (counted as an error)
           ++status_errors_;
           continue;
         }
-        in[i].append(buf, static_cast<std::size_t>(n));
+        in[i].append(buf, static_cast<std::size_t>(got));
         std::size_t nl;
         while ((nl = in[i].find('\n')) != std::string::npos) {
           const auto now = Clock::now();
@@ -211,8 +241,13 @@ class Load {
           if (!good) ++status_errors_;
           if (recording_ && latencies_us_.size() < kMaxSamples)
             latencies_us_.push_back(std::chrono::duration<double, std::micro>(now - sent[i]).count());
-          sent[i] = now;
-          sendAll(pfds[i].fd, line);
+          if (interval_.count() > 0) {
+            waiting[i] = false;
+            due[i] = sent[i] + interval_;
+          } else {
+            sent[i] = now;
+            sendAll(pfds[i].fd, line);
+          }
         }
       }
     }
@@ -243,6 +278,7 @@ class Load {
     }
   }
 
+  const Clock::duration interval_;
   std::vector<int> poll_fds_, read_fds_, deaf_fds_;
   bool ok_ = true;
   std::atomic<bool> stop_{false};
@@ -451,6 +487,11 @@ int main(int argc, char** argv) {
   app.add_option("--viewer-previews", fetch_previews,
                  "whether the viewers fetch every frame's preview (true) or only read events (false)");
   app.add_option("--daemon", daemon, "the polarigd to measure");
+  double paced_hz = 0;
+  app.add_option("--paced-hz", paced_hz,
+                 "also a phase with the 32 pollers each sending rig.status at this rate (a monitor's load; "
+                 "0: no such phase)")
+      ->check(CLI::Range(0.0, 1000.0));
   std::string config;
   app.add_option("--config", config, "the rig config polarigd runs (default: its embedded simulated rig)");
   app.add_option("--dir", dir, "socket and storage (same disk as a real session)");
@@ -558,6 +599,30 @@ int main(int argc, char** argv) {
     const long rss_loaded = rssKiB(pid);
     load.stop();
     if (!loaded_ok) return;
+
+    Phase paced;
+    std::vector<double> paced_lat;
+    std::uint64_t paced_errors = 0;
+    double paced_s = 0;
+    if (paced_hz > 0) {
+      Load monitors(socket, 32, 16, 16,
+                    std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / paced_hz)));
+      if (!monitors.ok()) {
+        std::fprintf(stderr, "could not connect the 64 paced clients\n");
+        return;
+      }
+      const auto paced_start = Clock::now();
+      monitors.start(600);
+      std::this_thread::sleep_for(std::chrono::milliseconds(500));
+      monitors.record(true);
+      const bool paced_ok = runTakes(ctl, takes, "paced", paced);
+      monitors.record(false);
+      paced_s = secondsSince(paced_start);
+      monitors.stop();
+      if (!paced_ok) return;
+      paced_lat = monitors.latenciesUs();
+      paced_errors = monitors.statusErrors();
+    }
     auto status = ctl.call("rig.status", json::object(), 5);
 
     const auto& lat = load.latenciesUs();
@@ -590,6 +655,16 @@ int main(int argc, char** argv) {
                 lat.size(), static_cast<double>(lat.size()) / load_s,
                 static_cast<unsigned long long>(load.statusErrors()), polarig::bench::percentile(lat, 50) / 1e3,
                 polarig::bench::percentile(lat, 99) / 1e3, polarig::bench::percentile(lat, 100) / 1e3);
+    if (paced_hz > 0) {
+      char name[48];
+      std::snprintf(name, sizeof name, "paced %g Hz", paced_hz);
+      printPhase(name, paced);
+      std::printf("rig.status, 32 pollers at %g Hz each (%zu calls, %.0f/s, %llu errors): p50 %.3f ms, p99 %.3f ms, "
+                  "max %.3f ms\n",
+                  paced_hz, paced_lat.size(), static_cast<double>(paced_lat.size()) / paced_s,
+                  static_cast<unsigned long long>(paced_errors), polarig::bench::percentile(paced_lat, 50) / 1e3,
+                  polarig::bench::percentile(paced_lat, 99) / 1e3, polarig::bench::percentile(paced_lat, 100) / 1e3);
+    }
     std::printf("events read by the 16 readers: %llu; events.dropped notices: %llu; daemon events_dropped: %s\n",
                 static_cast<unsigned long long>(load.eventsRead()),
                 static_cast<unsigned long long>(load.droppedNotices()),
