@@ -102,27 +102,45 @@ int main(int argc, char** argv) {
       for (int x = 0; x < depth.cols; ++x)
         if (depth.at<float>(y, x) > 0) depth.at<float>(y, x) += static_cast<float>(g(rng));
     const cv::Mat normals = noisy(v.normal, 1.0, 2);
-    std::vector<double> total, solve, build, correct, its, cpu;
-    for (int r = 0; r < runs; ++r) {
-      const double c0 = cpuSeconds();
-      auto res = geometry::refineDepth(ref, depth, normals, {});
-      cpu.push_back(cpuSeconds() - c0);
-      if (!res) {
-        std::fprintf(stderr, "refine: %s\n", res.error().message.c_str());
-        return 1;
+    // The same system solved cold (CG from the stereo depth) and with the
+    // coarse-to-fine warm start, alternated in one run (the machine's load
+    // changes between runs), with each solution's RMS to the truth depth.
+    for (const int levels : {0, geometry::RefineOptions{}.coarse_levels}) {
+      std::vector<double> total, solve, build, correct, its, cpu, rms;
+      json coarse;
+      for (int r = 0; r < runs; ++r) {
+        geometry::RefineOptions ro;
+        ro.coarse_levels = levels;
+        const double c0 = cpuSeconds();
+        auto res = geometry::refineDepth(ref, depth, normals, ro);
+        cpu.push_back(cpuSeconds() - c0);
+        if (!res) {
+          std::fprintf(stderr, "refine: %s\n", res.error().message.c_str());
+          return 1;
+        }
+        const json& t = res->info["timing_ms"];
+        total.push_back(t.value("total", 0.0));
+        solve.push_back(t.value("solve", 0.0));
+        build.push_back(t.value("build", 0.0));
+        correct.push_back(t.value("normal_correction", 0.0));
+        its.push_back(res->info.value("iterations", 0));
+        coarse = res->info.value("coarse_iterations", json::array());
+        double e2 = 0;
+        std::size_t ne = 0;
+        for (int y = 0; y < depth.rows; ++y)
+          for (int x = 0; x < depth.cols; ++x) {
+            const float z = res->depth.at<float>(y, x), t0 = v.depth.at<float>(y, x);
+            if (z > 0 && t0 > 0) e2 += (z - t0) * (z - t0), ++ne;
+          }
+        rms.push_back(1e3 * std::sqrt(e2 / std::max<std::size_t>(1, ne)));
       }
-      const json& t = res->info["timing_ms"];
-      total.push_back(t.value("total", 0.0));
-      solve.push_back(t.value("solve", 0.0));
-      build.push_back(t.value("build", 0.0));
-      correct.push_back(t.value("normal_correction", 0.0));
-      its.push_back(res->info.value("iterations", 0));
+      std::printf("refinement, %dx%d (%.2f MP, %d px valid), coarse_levels %d: median %.0f ms (target <= 1500 ms; "
+                  "CPU %.2f s; load average %.1f): normal correction %.0f, build %.0f, CG solve %.0f (%.0f iterations "
+                  "at full size, coarser levels %s); depth RMS to truth %.4f mm\n",
+                  ref.width, ref.height, ref.width * ref.height / 1e6, cv::countNonZero(v.mask), levels,
+                  bench::median(total), bench::median(cpu), loadAverage(), bench::median(correct), bench::median(build),
+                  bench::median(solve), bench::median(its), coarse.dump().c_str(), bench::median(rms));
     }
-    std::printf("refinement, %dx%d (%.2f MP, %d px valid): median %.0f ms (target <= 1500 ms; CPU %.2f s; load "
-                "average %.1f): normal correction %.0f, build %.0f, CG solve %.0f (%.0f iterations)\n",
-                ref.width, ref.height, ref.width * ref.height / 1e6, cv::countNonZero(v.mask), bench::median(total),
-                bench::median(cpu), loadAverage(), bench::median(correct), bench::median(build), bench::median(solve),
-                bench::median(its));
   }
   if (no_take) return 0;
 

@@ -289,10 +289,13 @@ class GeometryAccuracy : public ::testing::Test {
       fs::remove_all(dir_);
   }
 
-  // The embedded rig with `shape` and, when given, a calibration file.
-  fs::path writeRig(const std::string& name, const std::string& shape, const fs::path& calibration) {
+  // The embedded rig with `shape` (and sim.head.skin when `skin`) and, when
+  // given, a calibration file.
+  fs::path writeRig(const std::string& name, const std::string& shape, const fs::path& calibration,
+                    bool skin = false) {
     json rig = readJson(POLARIG_SIM_RIG_CONFIG);
     rig["sim"] = {{"head", {{"shape", shape}}}};
+    if (skin) rig["sim"]["head"]["skin"] = true;
     if (!calibration.empty()) rig["calibration"] = calibration.string();
     rig["reconstruction"] = {{"after_take", !calibration.empty()}};
     const fs::path file = dir_ / name;
@@ -379,8 +382,14 @@ TEST_F(GeometryAccuracy, CalibratedFaceGeometryAgainstTheSimTruth) {
     figure(id + " orientation error, deg", orient_deg, 0.05, 0.05);
   }
 
-  // 2. The face, on a rig naming the calibration: maps and geometry by the worker.
-  const json take = capture(writeRig("rig-face.json", "face", cal_file), dir_ / "face", "polarized-gradient-15");
+  // 2. The face, on a rig naming the calibration: maps and geometry by the
+  // worker. With sim.head.skin (its defaults: 15 um RMS wrinkles at 0.6-2 mm,
+  // 40 um pores at 1 mm spacing, the 3-40 mm bump_deg 3 waves displaced
+  // too): every relief is a real displacement, so the truth depth and the
+  // truth normals are of one surface (without skin the 3-40 mm waves only
+  // tilt the normals and the two truths disagree by ~0.15 mm).
+  const json take =
+      capture(writeRig("rig-face.json", "face", cal_file, true), dir_ / "face", "polarized-gradient-15");
   ASSERT_EQ(take.value("status", ""), "complete");
   const fs::path take_dir = take.at("path").get<std::string>();
   const json& rec = take.at("reconstruction");
@@ -436,6 +445,19 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
     const double refined_cov = cv::countNonZero((mask > 0) & both) / n_both;
     const double map_cov = cv::countNonZero((map_mask > 0) & both) / n_both;
     const double footprint_mm = 1e3 * cv::mean(t_depth, t_mask)[0] / ref.fx;
+    // Where the holes are, by how obliquely the face is seen: the larger of
+    // the two cameras' angles between the truth normal and the direction to
+    // the camera, per pixel of `both`.
+    cv::Mat view_deg(both.size(), CV_32FC1, cv::Scalar(90));
+    for (int y = 0; y < both.rows; ++y)
+      for (int x = 0; x < both.cols; ++x) {
+        if (!both.at<std::uint8_t>(y, x)) continue;
+        const cv::Vec3f pz = t_pos.at<cv::Vec3f>(y, x), nz = t_normal.at<cv::Vec3f>(y, x);
+        const cv::Vec3d p(pz[2], pz[1], pz[0]), n = cv::normalize(cv::Vec3d(nz[2], nz[1], nz[0]));
+        const double a = std::max(n.dot(cv::normalize(ref.centre() - p)), -1.0),
+                     b = std::max(n.dot(cv::normalize(other.centre() - p)), -1.0);
+        view_deg.at<float>(y, x) = static_cast<float>(std::acos(std::clamp(std::min(a, b), -1.0, 1.0)) * 180 / kPi);
+      }
     const double lowpass_px = 10 / footprint_mm;  // 10 mm on the face
 
     if (const char* dump = std::getenv("POLARIG_ACCURACY_DUMP")) {
@@ -472,6 +494,14 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
                 n_both, footprint_mm);
     std::printf("  coverage: maps %.1f %%, stereo %.1f %% (target >= 90 %%), refined %.1f %%\n", 100 * map_cov,
                 100 * stereo_cov, 100 * refined_cov);
+    std::printf("  stereo coverage by the more oblique camera's view angle:");
+    for (const double lim : {30.0, 45.0, 60.0, 70.0, 78.0, 90.0}) {
+      const cv::Mat in = both & (view_deg <= lim);
+      const double n_in = cv::countNonZero(in);
+      std::printf(" <= %.0f deg %.1f %% (%.0f %% of the face)", lim, n_in ? 100 * cv::countNonZero((stereo > 0) & in) / n_in : 0.0,
+                  100 * n_in / n_both);
+    }
+    std::printf("\n");
     std::printf("  stereo depth: RMS %.3f mm (target <= 0.3), best plane removed %.3f mm, 10 mm low-pass %.3f mm; "
                 "mean %.3f mm, median |error| %.3f mm, %.1f %% within 1 mm\n",
                 se.rms_mm, se.plane_removed_mm, se.lowpass_mm, se.mean_mm, se.median_mm, 100 * se.within_1mm);
@@ -483,18 +513,18 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
                 "target <= 1.2)\n",
                 refined_deg, map_deg, refined_deg / map_deg);
 
-    // Stereo's mismatch clusters are dropped as small disparity regions
-    // (RMS 4.6 -> 0.33 mm); coverage stays at 59 %: SGBM leaves thin
-    // unmatched bands across the face (docs/reconstruction.md "Geometry").
-    // Guards beyond the measured figures, where the target is not met.
-    figure("stereo coverage of the face both see", stereo_cov, 0.90, 0.50, false);
+    // On the skin face (2026-12-17, docs/reconstruction.md "Geometry"): the
+    // holes are where one camera sees the face obliquely (coverage 99 %
+    // within 45 deg, 97 % within 60 deg); the targets not met are asserted
+    // as guards beyond today's figures, so a regression still fails.
+    figure("stereo coverage of the face both see", stereo_cov, 0.90, 0.65, false);
     figure("stereo depth RMS, mm", se.rms_mm, 0.3, 0.6);
     figure("stereo depth median |error|, mm", se.median_mm, NAN, 0.2);
     figure("stereo depth within 1 mm, fraction", se.within_1mm, NAN, 0.97, false);
-    figure("refined depth RMS, mm", re.rms_mm, 0.1, 0.5);
-    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.13);
-    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 0.5);
-    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 4.5);
+    figure("refined depth RMS, mm", re.rms_mm, 0.1, 0.4);
+    figure("refined depth median |error|, mm", re.median_mm, NAN, 0.1);
+    figure("position.exr RMS, mm", pos_rms_mm, 0.1, 0.4);
+    figure("refined normals / normal map mean error", refined_deg / map_deg, 1.2, 2.0);
 
     const Ply ply = parsePly(gdir / "mesh.ply");
     ASSERT_TRUE(ply.ok) << ply.why;

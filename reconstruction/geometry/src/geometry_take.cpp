@@ -262,11 +262,13 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
 
     StereoOptions so = opt.stereo;
     so.threads = opt.threads;
+    if (const char* dbg = std::getenv("POLARIG_STEREO_DEBUG_DIR"); dbg && *dbg && so.debug_dir.empty())
+      so.debug_dir = dbg;
+    RefineOptions ro = opt.refine;
+    ro.threads = opt.threads;
     auto stereo = stereoDepth(ref, other, ref_img.value(), other_img.value(), mask.value(), so, normals.value());
     if (!stereo) return std::move(stereo).error();
     if (auto e = cancelled()) return std::move(*e);
-    RefineOptions ro = opt.refine;
-    ro.threads = opt.threads;
     auto refined = refineDepth(ref, stereo->depth, normals.value(), ro);
     if (!refined) return std::move(refined).error();
     if (auto e = cancelled()) return std::move(*e);
@@ -332,7 +334,9 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
                      {"downscale", so.downscale}}},
                    {"refine",
                     {{"lambda", ro.lambda}, {"normal_lowpass_mm", ro.normal_lowpass_mm},
-                     {"max_iterations", ro.max_iterations}, {"tolerance", ro.tolerance}}},
+                     {"max_iterations", ro.max_iterations}, {"tolerance_um", ro.tolerance_um},
+                     {"coarse_levels", ro.coarse_levels}, {"robust_mm", ro.robust_mm},
+                     {"robust_rounds", ro.robust_rounds}}},
                    {"exr_compression", opt.exr_compression}}},
                  {"stereo", stereo->info},
                  {"refine", refined->info},

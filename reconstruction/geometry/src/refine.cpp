@@ -98,6 +98,255 @@ inline cv::Vec3d rotateLike(const cv::Vec3d& a, const cv::Vec3d& b, const cv::Ve
   return v * c + u.cross(v) * s + u * (u.dot(v)) * (1 - c);  // Rodrigues
 }
 
+
+// Sum over neighbour pairs of the tangent residual (n . (z_j r_j - z_i r_i))^2
+// of `depth`, for the pairs the system couples (no step over `jump` in `stereo`).
+double tangentResidual2(const cv::Mat& grid, const cv::Mat& depth, const cv::Mat& stereo, const cv::Mat& nm,
+                        const cv::Mat& valid, double jump) {
+  double e = 0;
+  for (int y = 0; y < depth.rows; ++y)
+    for (int x = 0; x < depth.cols; ++x) {
+      if (!valid.at<std::uint8_t>(y, x)) continue;
+      const cv::Vec2f gi = grid.at<cv::Vec2f>(y, x);
+      const cv::Vec3d ni(nm.at<cv::Vec3f>(y, x));
+      for (int dir = 0; dir < 2; ++dir) {
+        const int qx = x + (dir == 0), qy = y + (dir == 1);
+        if (qx >= depth.cols || qy >= depth.rows || !valid.at<std::uint8_t>(qy, qx)) continue;
+        if (std::abs(stereo.at<float>(qy, qx) - stereo.at<float>(y, x)) > jump) continue;
+        const cv::Vec2f gj = grid.at<cv::Vec2f>(qy, qx);
+        const cv::Vec3d nbar = cv::normalize(ni + cv::Vec3d(nm.at<cv::Vec3f>(qy, qx)));
+        const double r = -nbar.dot(cv::Vec3d(gi[0], gi[1], 1)) * depth.at<float>(y, x) +
+                         nbar.dot(cv::Vec3d(gj[0], gj[1], 1)) * depth.at<float>(qy, qx);
+        e += r * r;
+      }
+    }
+  return e;
+}
+
+struct LevelSolve {
+  cv::Mat depth;  // CV_32FC1, 0 outside `valid`
+  int pixels = 0;
+  std::size_t edges = 0, downweighted = 0;
+  int iterations = 0;                  // this level's CG iterations (robust rounds included)
+  std::vector<int> coarse_iterations;  // each coarser level's, finest first
+  double solver_error = 0, build_ms = 0, solve_ms = 0;
+  bool finite = true;
+};
+
+// One level of the Nehab system: unknowns the `valid` pixels' depths, the
+// position weight `wp` per pixel against `stereo`, the normal weight `wn`
+// per neighbour pair (normals `nm`, camera frame, rays `grid`); the CG
+// starts from `guess` where it is > 0, else from the stereo depth.
+// `robust_rounds` Cauchy rounds on the position term follow (RefineOptions).
+LevelSolve solveLevel(const cv::Mat& grid, const cv::Mat& stereo, const cv::Mat& nm, const cv::Mat& valid, double wp,
+                      double wn, double jump, const cv::Mat& guess, int robust_rounds, const RefineOptions& opt) {
+  const int W = stereo.cols, H = stereo.rows;
+  LevelSolve ls;
+  const auto t2 = std::chrono::steady_clock::now();
+  // Unknowns: the valid pixels in raster order.
+  std::vector<int> index(static_cast<std::size_t>(W) * static_cast<std::size_t>(H), -1);
+  int n = 0;
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x)
+      if (valid.at<std::uint8_t>(y, x)) index[static_cast<std::size_t>(y) * W + x] = n++;
+  ls.pixels = n;
+  // Per unknown: the diagonal and its couplings to the right and lower
+  // neighbours (the normal equations of a 4-neighbour stencil are symmetric).
+  std::vector<double> diag(static_cast<std::size_t>(n), 0.0), right(static_cast<std::size_t>(n), 0.0),
+      down(static_cast<std::size_t>(n), 0.0), rhs(static_cast<std::size_t>(n), 0.0);
+  auto ray = [&](int x, int y) {
+    const cv::Vec2f g = grid.at<cv::Vec2f>(y, x);
+    return cv::Vec3d(g[0], g[1], 1);
+  };
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const int i = index[static_cast<std::size_t>(y) * W + x];
+      if (i < 0) continue;
+      const double zi = stereo.at<float>(y, x);
+      diag[static_cast<std::size_t>(i)] += wp;
+      rhs[static_cast<std::size_t>(i)] += wp * zi;
+      const cv::Vec3d ni(nm.at<cv::Vec3f>(y, x)), ri = ray(x, y);
+      for (int dir = 0; dir < 2; ++dir) {
+        const int qx = x + (dir == 0), qy = y + (dir == 1);
+        if (qx >= W || qy >= H) continue;
+        const int j = index[static_cast<std::size_t>(qy) * W + qx];
+        if (j < 0) continue;
+        const double zj = stereo.at<float>(qy, qx);
+        if (std::abs(zj - zi) > jump) continue;
+        const cv::Vec3d nbar = cv::normalize(ni + cv::Vec3d(nm.at<cv::Vec3f>(qy, qx)));
+        // Tangent P_j - P_i = z_j r_j - z_i r_i orthogonal to the normal.
+        const double a = -nbar.dot(ri), b = nbar.dot(ray(qx, qy));
+        diag[static_cast<std::size_t>(i)] += wn * a * a;
+        diag[static_cast<std::size_t>(j)] += wn * b * b;
+        (dir == 0 ? right : down)[static_cast<std::size_t>(i)] += wn * a * b;
+        ++ls.edges;
+      }
+    }
+  // Compressed columns (the matrix is symmetric: column i = row i), entries
+  // in increasing row order: up, left, self, right, down.
+  std::vector<int> outer(static_cast<std::size_t>(n) + 1), inner, diag_at(static_cast<std::size_t>(n), -1);
+  std::vector<double> values;
+  inner.reserve(static_cast<std::size_t>(n) * 5);
+  values.reserve(static_cast<std::size_t>(n) * 5);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const int i = index[static_cast<std::size_t>(y) * W + x];
+      if (i < 0) continue;
+      outer[static_cast<std::size_t>(i)] = static_cast<int>(inner.size());
+      auto add = [&](int j, double v) {
+        if (j >= 0 && v != 0) inner.push_back(j), values.push_back(v);
+      };
+      diag_at[static_cast<std::size_t>(i)] = static_cast<int>(values.size());  // the next add is the diagonal
+      if (y > 0) {
+        const int u = index[static_cast<std::size_t>(y - 1) * W + x];
+        if (u >= 0) add(u, down[static_cast<std::size_t>(u)]);
+      }
+      if (x > 0) {
+        const int l = index[static_cast<std::size_t>(y) * W + x - 1];
+        if (l >= 0) add(l, right[static_cast<std::size_t>(l)]);
+      }
+      add(i, diag[static_cast<std::size_t>(i)]);
+      if (x + 1 < W) add(index[static_cast<std::size_t>(y) * W + x + 1], right[static_cast<std::size_t>(i)]);
+      if (y + 1 < H) add(index[static_cast<std::size_t>(y + 1) * W + x], down[static_cast<std::size_t>(i)]);
+    }
+  outer[static_cast<std::size_t>(n)] = static_cast<int>(inner.size());
+  // The matrix is symmetric, so its compressed columns read as compressed
+  // rows too: row-major is what Eigen's sparse-times-vector product runs
+  // in parallel (OpenMP) inside the conjugate gradient with Lower|Upper.
+  const Eigen::Map<const Eigen::SparseMatrix<double, Eigen::RowMajor>> A(
+      n, n, static_cast<Eigen::Index>(values.size()), outer.data(), inner.data(), values.data());
+  Eigen::Map<Eigen::VectorXd> b(rhs.data(), n);
+  Eigen::VectorXd z0(n), zs(n);
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const int i = index[static_cast<std::size_t>(y) * W + x];
+      if (i < 0) continue;
+      z0(i) = stereo.at<float>(y, x);
+      const float gz = guess.empty() ? 0.0f : guess.at<float>(y, x);
+      zs(i) = gz > 0 ? gz : z0(i);
+    }
+  std::vector<double> pos_w(static_cast<std::size_t>(n), wp);  // each pixel's position weight
+  ls.build_ms = msSince(t2);
+
+  const auto t3 = std::chrono::steady_clock::now();
+#ifdef POLARIG_OPENMP
+  Eigen::setNbThreads(std::max(1, opt.threads));
+#endif
+  Eigen::ConjugateGradient<Eigen::SparseMatrix<double, Eigen::RowMajor>, Eigen::Lower | Eigen::Upper> cg;
+  cg.setMaxIterations(opt.max_iterations);
+  // Eigen stops at |r| <= tol |b|. The smoothest modes' eigenvalues are
+  // about wp (the normal term does not see them), so |r| <= wp e sqrt(n)
+  // bounds their RMS depth error by e = tolerance_um; every other mode's
+  // error is smaller still. |b| holds the absolute depth (metres), so a
+  // relative tolerance would ask for nanometres.
+  const double bnorm = b.norm();
+  cg.setTolerance(bnorm > 0 ? std::min(1e-2, wp * opt.tolerance_um * 1e-6 * std::sqrt(static_cast<double>(n)) / bnorm)
+                            : 1e-7);
+  cg.compute(A);
+  Eigen::VectorXd z = cg.solveWithGuess(b, zs);
+  ls.iterations = static_cast<int>(cg.iterations());
+  // Robust rounds: Cauchy weights on the position term from the distance
+  // between each stereo depth and the solved surface, solved again from it.
+  const double c = opt.robust_mm * 1e-3;
+  for (int round = 0; round < robust_rounds && c > 0 && z.allFinite(); ++round) {
+    ls.downweighted = 0;
+    for (int i = 0; i < n; ++i) {
+      const double r = (z(i) - z0(i)) / c;
+      const double w = wp / (1 + r * r);
+      ls.downweighted += r * r > 1;
+      const std::size_t k = static_cast<std::size_t>(diag_at[static_cast<std::size_t>(i)]);
+      values[k] += w - pos_w[static_cast<std::size_t>(i)];
+      b(i) += (w - pos_w[static_cast<std::size_t>(i)]) * z0(i);
+      pos_w[static_cast<std::size_t>(i)] = w;
+    }
+    cg.compute(A);
+    z = cg.solveWithGuess(b, z);
+    ls.iterations += static_cast<int>(cg.iterations());
+  }
+  ls.solve_ms = msSince(t3);
+  ls.solver_error = cg.error();
+  ls.finite = z.allFinite();
+  ls.depth = cv::Mat(stereo.size(), CV_32FC1, cv::Scalar(0));
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      const int i = index[static_cast<std::size_t>(y) * W + x];
+      if (i >= 0) ls.depth.at<float>(y, x) = static_cast<float>(z(i));
+    }
+  return ls;
+}
+
+// Coarse to fine: the problem on 2x2 blocks (mean depth and normal of the
+// block's valid pixels, a camera of half the focal length whose pixel
+// centres are the blocks' centres) is solved first, recursively, and its
+// solution interpolated as this level's warm start. The coarse position
+// weight is 4 wp per pixel (the same weight per area of surface; the normal
+// term's per-area weight is unchanged by the block size), so its solution
+// has the low band of the fine one. The robust rounds run at full size only.
+LevelSolve solvePyramid(const CameraModel& cam, const cv::Mat& grid, const cv::Mat& stereo, const cv::Mat& nm,
+                        const cv::Mat& valid, double wp, double wn, double jump, const RefineOptions& opt,
+                        int level) {
+  const int W = stereo.cols, H = stereo.rows;
+  cv::Mat guess;
+  std::vector<int> coarse_its;
+  double coarse_build = 0, coarse_solve = 0;
+  constexpr int kMinCoarsePixels = 20000;  // below this a level's CG is cheap: no coarser start
+  if (level < opt.coarse_levels && cv::countNonZero(valid) >= kMinCoarsePixels && W >= 8 && H >= 8) {
+    CameraModel c2 = cam;
+    c2.width = (W + 1) / 2, c2.height = (H + 1) / 2;
+    c2.fx = cam.fx / 2, c2.fy = cam.fy / 2;
+    c2.cx = (cam.cx - 0.5) / 2, c2.cy = (cam.cy - 0.5) / 2;  // fine (2X + 0.5) is coarse X
+    cv::Mat s2(c2.height, c2.width, CV_32FC1, cv::Scalar(0)), n2(c2.height, c2.width, CV_32FC3, cv::Scalar::all(0));
+    cv::Mat v2(c2.height, c2.width, CV_8UC1, cv::Scalar(0));
+    for (int Y = 0; Y < c2.height; ++Y)
+      for (int X = 0; X < c2.width; ++X) {
+        double zsum = 0;
+        cv::Vec3f nsum(0, 0, 0);
+        int k = 0;
+        for (int dy = 0; dy < 2; ++dy)
+          for (int dx = 0; dx < 2; ++dx) {
+            const int x = 2 * X + dx, y = 2 * Y + dy;
+            if (x >= W || y >= H || !valid.at<std::uint8_t>(y, x)) continue;
+            zsum += stereo.at<float>(y, x);
+            nsum += nm.at<cv::Vec3f>(y, x);
+            ++k;
+          }
+        if (k == 0 || cv::norm(nsum) < 1e-6) continue;
+        s2.at<float>(Y, X) = static_cast<float>(zsum / k);
+        n2.at<cv::Vec3f>(Y, X) = nsum * static_cast<float>(1.0 / cv::norm(nsum));
+        v2.at<std::uint8_t>(Y, X) = 255;
+      }
+    RefineOptions o2 = opt;
+    LevelSolve cs = solvePyramid(c2, undistortedGrid(c2), s2, n2, v2, 4 * wp, wn, 2 * jump, o2, level + 1);
+    if (cs.finite) {
+      // Bilinear from the valid coarse neighbours: fine x sits at coarse (x - 0.5) / 2.
+      guess = cv::Mat(H, W, CV_32FC1, cv::Scalar(0));
+      for (int y = 0; y < H; ++y)
+        for (int x = 0; x < W; ++x) {
+          if (!valid.at<std::uint8_t>(y, x)) continue;
+          const double u = (x - 0.5) / 2, v = (y - 0.5) / 2;
+          const int u0 = static_cast<int>(std::floor(u)), v0 = static_cast<int>(std::floor(v));
+          double sw = 0, sz = 0;
+          for (int j = 0; j < 2; ++j)
+            for (int i = 0; i < 2; ++i) {
+              const int X = u0 + i, Y = v0 + j;
+              if (X < 0 || Y < 0 || X >= c2.width || Y >= c2.height) continue;
+              const float zc = cs.depth.at<float>(Y, X);
+              if (!(zc > 0)) continue;
+              const double w = (i ? u - u0 : 1 - (u - u0)) * (j ? v - v0 : 1 - (v - v0));
+              sw += w, sz += w * zc;
+            }
+          if (sw > 1e-6) guess.at<float>(y, x) = static_cast<float>(sz / sw);
+        }
+      coarse_its.push_back(cs.iterations);
+      coarse_its.insert(coarse_its.end(), cs.coarse_iterations.begin(), cs.coarse_iterations.end());
+      coarse_build = cs.build_ms, coarse_solve = cs.solve_ms;
+    }
+  }
+  LevelSolve ls = solveLevel(grid, stereo, nm, valid, wp, wn, jump, guess, level == 0 ? opt.robust_rounds : 0, opt);
+  ls.coarse_iterations = std::move(coarse_its);
+  ls.build_ms += coarse_build, ls.solve_ms += coarse_solve;
+  return ls;
+}
 }  // namespace
 
 cv::Mat positionsFromDepth(const CameraModel& cam, const cv::Mat& depth) {
@@ -183,164 +432,41 @@ Result<RefineResult> refineDepth(const CameraModel& cam, const cv::Mat& stereo, 
   }
   const double t_correct = msSince(t1);
 
-  // Unknowns: the valid pixels in raster order.
-  const auto t2 = std::chrono::steady_clock::now();
-  std::vector<int> index(static_cast<std::size_t>(W) * static_cast<std::size_t>(H), -1);
-  int n = 0;
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x)
-      if (valid.at<std::uint8_t>(y, x)) index[static_cast<std::size_t>(y) * W + x] = n++;
-  // Per unknown: the diagonal and its couplings to the right and lower
-  // neighbours (the normal equations of a 4-neighbour stencil are symmetric).
-  std::vector<double> diag(static_cast<std::size_t>(n), 0.0), right(static_cast<std::size_t>(n), 0.0),
-      down(static_cast<std::size_t>(n), 0.0), rhs(static_cast<std::size_t>(n), 0.0);
+  // The system, solved coarse to fine: each coarser level's solution is the
+  // next finer level's warm start (the CG's slow modes are the smooth ones).
   const double wp = opt.lambda, wn = 1 - opt.lambda;
   // A depth step of more than this between neighbours is an occlusion edge: no tangent across it.
   const double jump = 20 * footprint;
-  auto ray = [&](int x, int y) {
-    const cv::Vec2f g = grid.at<cv::Vec2f>(y, x);
-    return cv::Vec3d(g[0], g[1], 1);
-  };
-  double en0 = 0;
-  std::size_t edges = 0;
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int i = index[static_cast<std::size_t>(y) * W + x];
-      if (i < 0) continue;
-      const double zi = stereo.at<float>(y, x);
-      diag[static_cast<std::size_t>(i)] += wp;
-      rhs[static_cast<std::size_t>(i)] += wp * zi;
-      const cv::Vec3d ni(nm.at<cv::Vec3f>(y, x)), ri = ray(x, y);
-      for (int dir = 0; dir < 2; ++dir) {
-        const int qx = x + (dir == 0), qy = y + (dir == 1);
-        if (qx >= W || qy >= H) continue;
-        const int j = index[static_cast<std::size_t>(qy) * W + qx];
-        if (j < 0) continue;
-        const double zj = stereo.at<float>(qy, qx);
-        if (std::abs(zj - zi) > jump) continue;
-        const cv::Vec3d nbar = cv::normalize(ni + cv::Vec3d(nm.at<cv::Vec3f>(qy, qx)));
-        // Tangent P_j - P_i = z_j r_j - z_i r_i orthogonal to the normal.
-        const double a = -nbar.dot(ri), b = nbar.dot(ray(qx, qy));
-        diag[static_cast<std::size_t>(i)] += wn * a * a;
-        diag[static_cast<std::size_t>(j)] += wn * b * b;
-        (dir == 0 ? right : down)[static_cast<std::size_t>(i)] += wn * a * b;
-        en0 += (a * zi + b * zj) * (a * zi + b * zj);
-        ++edges;
-      }
-    }
-  // Compressed columns (the matrix is symmetric: column i = row i), entries
-  // in increasing row order: up, left, self, right, down.
-  std::vector<int> outer(static_cast<std::size_t>(n) + 1), inner, diag_at(static_cast<std::size_t>(n), -1);
-  std::vector<double> values;
-  inner.reserve(static_cast<std::size_t>(n) * 5);
-  values.reserve(static_cast<std::size_t>(n) * 5);
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int i = index[static_cast<std::size_t>(y) * W + x];
-      if (i < 0) continue;
-      outer[static_cast<std::size_t>(i)] = static_cast<int>(inner.size());
-      auto add = [&](int j, double v) {
-        if (j >= 0 && v != 0) inner.push_back(j), values.push_back(v);
-      };
-      diag_at[static_cast<std::size_t>(i)] = static_cast<int>(values.size());  // the next add is the diagonal
-      if (y > 0) {
-        const int u = index[static_cast<std::size_t>(y - 1) * W + x];
-        if (u >= 0) add(u, down[static_cast<std::size_t>(u)]);
-      }
-      if (x > 0) {
-        const int l = index[static_cast<std::size_t>(y) * W + x - 1];
-        if (l >= 0) add(l, right[static_cast<std::size_t>(l)]);
-      }
-      add(i, diag[static_cast<std::size_t>(i)]);
-      if (x + 1 < W) add(index[static_cast<std::size_t>(y) * W + x + 1], right[static_cast<std::size_t>(i)]);
-      if (y + 1 < H) add(index[static_cast<std::size_t>(y + 1) * W + x], down[static_cast<std::size_t>(i)]);
-    }
-  outer[static_cast<std::size_t>(n)] = static_cast<int>(inner.size());
-  // The matrix is symmetric, so its compressed columns read as compressed
-  // rows too: row-major is what Eigen's sparse-times-vector product runs
-  // in parallel (OpenMP) inside the conjugate gradient with Lower|Upper.
-  const Eigen::Map<const Eigen::SparseMatrix<double, Eigen::RowMajor>> A(
-      n, n, static_cast<Eigen::Index>(values.size()), outer.data(), inner.data(), values.data());
-  Eigen::Map<Eigen::VectorXd> b(rhs.data(), n);
-  Eigen::VectorXd z0(n);
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int i = index[static_cast<std::size_t>(y) * W + x];
-      if (i >= 0) z0(i) = stereo.at<float>(y, x);
-    }
-  std::vector<double> pos_w(static_cast<std::size_t>(n), wp);  // each pixel's position weight
-  const double t_build = msSince(t2);
-
-  const auto t3 = std::chrono::steady_clock::now();
-#ifdef POLARIG_OPENMP
-  Eigen::setNbThreads(std::max(1, opt.threads));
-#endif
-  Eigen::ConjugateGradient<Eigen::SparseMatrix<double, Eigen::RowMajor>, Eigen::Lower | Eigen::Upper> cg;
-  cg.setMaxIterations(opt.max_iterations);
-  cg.setTolerance(opt.tolerance);
-  cg.compute(A);
-  Eigen::VectorXd z = cg.solveWithGuess(b, z0);
-  int cg_iterations = static_cast<int>(cg.iterations());
-  // Robust rounds: Cauchy weights on the position term from the distance
-  // between each stereo depth and the solved surface, solved again from it.
-  std::size_t downweighted = 0;
-  const double c = opt.robust_mm * 1e-3;
-  for (int round = 0; round < opt.robust_rounds && c > 0 && z.allFinite(); ++round) {
-    downweighted = 0;
-    for (int i = 0; i < n; ++i) {
-      const double r = (z(i) - z0(i)) / c;
-      const double w = wp / (1 + r * r);
-      downweighted += r * r > 1;
-      const std::size_t k = static_cast<std::size_t>(diag_at[static_cast<std::size_t>(i)]);
-      values[k] += w - pos_w[static_cast<std::size_t>(i)];
-      b(i) += (w - pos_w[static_cast<std::size_t>(i)]) * z0(i);
-      pos_w[static_cast<std::size_t>(i)] = w;
-    }
-    cg.compute(A);
-    z = cg.solveWithGuess(b, z);
-    cg_iterations += static_cast<int>(cg.iterations());
-  }
-  const double t_solve = msSince(t3);
-  if (!z.allFinite()) return makeError(ErrorCode::Internal, "solver_failed", "camera " + cam.id + ": refinement diverged");
+  const LevelSolve ls = solvePyramid(cam, grid, stereo, nm, valid, wp, wn, jump, opt, 0);
+  if (!ls.finite) return makeError(ErrorCode::Internal, "solver_failed", "camera " + cam.id + ": refinement diverged");
+  const double t_build = ls.build_ms, t_solve = ls.solve_ms;
 
   RefineResult out;
-  out.depth = cv::Mat(stereo.size(), CV_32FC1, cv::Scalar(0));
-  double dp = 0;
-  for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int i = index[static_cast<std::size_t>(y) * W + x];
-      if (i < 0) continue;
-      out.depth.at<float>(y, x) = static_cast<float>(z(i));
-      dp += (z(i) - z0(i)) * (z(i) - z0(i));
-    }
+  out.depth = ls.depth;
   const auto t4 = std::chrono::steady_clock::now();
   out.normal = normalsFromDepth(cam, out.depth);
   out.mask = valid.clone();
   for (int y = 0; y < H; ++y)
     for (int x = 0; x < W; ++x)
       if (out.normal.at<cv::Vec3f>(y, x) == cv::Vec3f(0, 0, 0)) out.mask.at<std::uint8_t>(y, x) = 0;
-  double en1 = 0;
+  const int n = ls.pixels;
+  const std::size_t edges = ls.edges;
+  double dp = 0;
   for (int y = 0; y < H; ++y)
-    for (int x = 0; x < W; ++x) {
-      const int i = index[static_cast<std::size_t>(y) * W + x];
-      if (i < 0) continue;
-      const cv::Vec3d ni(nm.at<cv::Vec3f>(y, x));
-      for (int dir = 0; dir < 2; ++dir) {
-        const int qx = x + (dir == 0), qy = y + (dir == 1);
-        if (qx >= W || qy >= H) continue;
-        const int j = index[static_cast<std::size_t>(qy) * W + qx];
-        if (j < 0 || std::abs(z0(j) - z0(i)) > jump) continue;
-        const cv::Vec3d nbar = cv::normalize(ni + cv::Vec3d(nm.at<cv::Vec3f>(qy, qx)));
-        const double r = -nbar.dot(ray(x, y)) * z(i) + nbar.dot(ray(qx, qy)) * z(j);
-        en1 += r * r;
+    for (int x = 0; x < W; ++x)
+      if (valid.at<std::uint8_t>(y, x)) {
+        const double d = out.depth.at<float>(y, x) - stereo.at<float>(y, x);
+        dp += d * d;
       }
-    }
+  const double en0 = tangentResidual2(grid, stereo, stereo, nm, valid, jump);
+  const double en1 = tangentResidual2(grid, out.depth, stereo, nm, valid, jump);
   info["pixels"] = n;
   info["edges"] = edges;
-  info["iterations"] = cg_iterations;
+  info["iterations"] = ls.iterations;  // at full resolution (robust rounds included)
+  info["coarse_iterations"] = ls.coarse_iterations;  // per coarser level, finest first
   info["robust_rounds"] = opt.robust_rounds;
-  info["robust_downweighted"] = downweighted;  // pixels further than robust_mm from the surface
-  info["solver_error"] = cg.error();
+  info["robust_downweighted"] = ls.downweighted;  // pixels further than robust_mm from the surface
+  info["solver_error"] = ls.solver_error;
   info["change_from_stereo_rms_mm"] = 1e3 * std::sqrt(dp / std::max(1, n));
   info["tangent_residual_rms_mm"] = {{"stereo", 1e3 * std::sqrt(en0 / std::max<std::size_t>(1, edges))},
                                      {"refined", 1e3 * std::sqrt(en1 / std::max<std::size_t>(1, edges))}};

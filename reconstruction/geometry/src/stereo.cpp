@@ -4,8 +4,10 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdlib>
 
 #include <opencv2/calib3d.hpp>
+#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/geometry/geometry.h"
@@ -118,6 +120,100 @@ std::size_t dropSmallRegions(const cv::Mat& disp, cv::Mat& valid, double step, s
       }
     }
   return dropped;
+}
+
+// A dense, smooth guess of a disparity field from its valid pixels:
+// normalised convolution at sigma, then 4x wider scales for what is still
+// a hole (a wide Gaussian runs on a reduced image). Only where `where`.
+cv::Mat fillSmooth(const cv::Mat& disp, const cv::Mat& valid, const cv::Mat& where, double sigma, cv::Mat& scale) {
+  cv::Mat w, dw;
+  valid.convertTo(w, CV_32F, 1.0 / 255);
+  dw = disp.mul(w);
+  cv::Mat out(disp.size(), CV_32FC1, cv::Scalar(0)), have(disp.size(), CV_8UC1, cv::Scalar(0));
+  scale = cv::Mat(disp.size(), CV_32FC1, cv::Scalar(0));  // the sigma each pixel's guess came from
+  for (double s = sigma; s < 4 * std::max(disp.cols, disp.rows); s *= 4) {
+    const int reduce = std::max(1, static_cast<int>(s / 3));
+    cv::Mat bw, bdw;
+    if (reduce > 1) {
+      const cv::Size small((disp.cols + reduce - 1) / reduce, (disp.rows + reduce - 1) / reduce);
+      cv::resize(w, bw, small, 0, 0, cv::INTER_AREA);
+      cv::resize(dw, bdw, small, 0, 0, cv::INTER_AREA);
+      cv::GaussianBlur(bw, bw, cv::Size(0, 0), s / reduce, s / reduce, cv::BORDER_CONSTANT);
+      cv::GaussianBlur(bdw, bdw, cv::Size(0, 0), s / reduce, s / reduce, cv::BORDER_CONSTANT);
+      cv::resize(bw, bw, disp.size(), 0, 0, cv::INTER_LINEAR);
+      cv::resize(bdw, bdw, disp.size(), 0, 0, cv::INTER_LINEAR);
+    } else {
+      cv::GaussianBlur(w, bw, cv::Size(0, 0), s, s, cv::BORDER_CONSTANT);
+      cv::GaussianBlur(dw, bdw, cv::Size(0, 0), s, s, cv::BORDER_CONSTANT);
+    }
+    bool holes = false;
+    for (int y = 0; y < disp.rows; ++y)
+      for (int x = 0; x < disp.cols; ++x) {
+        if (!where.at<std::uint8_t>(y, x) || have.at<std::uint8_t>(y, x)) continue;
+        const float ww = bw.at<float>(y, x);
+        if (ww > 1e-3f) {
+          out.at<float>(y, x) = bdw.at<float>(y, x) / ww;
+          have.at<std::uint8_t>(y, x) = 1;
+          scale.at<float>(y, x) = static_cast<float>(s);
+        } else {
+          holes = true;
+        }
+      }
+    if (!holes) break;
+  }
+  return out;
+}
+
+// Diagnosis (StereoOptions::debug_dir): rectified images, disparity, and
+// the check that dropped each rectified pixel, attributed by re-running
+// SGBM with one of its own checks off at a time. Colours (BGR): black
+// unlit, red uniqueness, orange left-right check, blue speckle filter,
+// white several or none of those (the search range, the blind band),
+// yellow the 5x5 median check, magenta the region filter, grey valid.
+template <typename Rerun>
+void writeStereoDebug(const std::string& dir, const std::string& id, const cv::Mat& L8, const cv::Mat& R8,
+                      const cv::Mat& disp, const cv::Mat& lit, const cv::Mat& sgbm_valid, const cv::Mat& median_kept,
+                      const cv::Mat& valid, Rerun rerun, const StereoOptions& opt, json& info) {
+  const std::filesystem::path d(dir);
+  std::error_code ec;
+  std::filesystem::create_directories(d, ec);
+  cv::imwrite((d / ("rect_left_" + id + ".png")).string(), L8);
+  cv::imwrite((d / ("rect_right_" + id + ".png")).string(), R8);
+  double lo = 0, hi = 1;
+  cv::minMaxLoc(disp, &lo, &hi, nullptr, nullptr, valid);
+  cv::Mat d8;
+  disp.convertTo(d8, CV_8U, 250 / std::max(1e-6, hi - lo), -lo * 250 / std::max(1e-6, hi - lo));
+  d8.setTo(0, valid == 0);
+  cv::imwrite((d / ("disparity_" + id + ".png")).string(), d8);
+  const cv::Mat no_uniq = rerun(0, opt.lr_max_diff, opt.speckle_window);
+  const cv::Mat no_lr = rerun(opt.uniqueness_ratio, -1, opt.speckle_window);
+  const cv::Mat no_speckle = rerun(opt.uniqueness_ratio, opt.lr_max_diff, 0);
+  cv::Mat why(L8.size(), CV_8UC3, cv::Scalar(0, 0, 0));
+  std::size_t n_uniq = 0, n_lr = 0, n_speckle = 0, n_other = 0, n_median = 0, n_region = 0, n_lit = 0;
+  for (int y = 0; y < why.rows; ++y)
+    for (int x = 0; x < why.cols; ++x) {
+      if (!lit.at<std::uint8_t>(y, x)) continue;
+      ++n_lit;
+      cv::Vec3b& c = why.at<cv::Vec3b>(y, x);
+      if (!sgbm_valid.at<std::uint8_t>(y, x)) {
+        const bool u = no_uniq.at<std::uint8_t>(y, x), l = no_lr.at<std::uint8_t>(y, x),
+                   s = no_speckle.at<std::uint8_t>(y, x);
+        if (u + l + s != 1) c = {255, 255, 255}, ++n_other;
+        else if (u) c = {0, 0, 255}, ++n_uniq;
+        else if (l) c = {0, 140, 255}, ++n_lr;
+        else c = {255, 0, 0}, ++n_speckle;
+      } else if (!median_kept.at<std::uint8_t>(y, x)) {
+        c = {0, 255, 255}, ++n_median;
+      } else if (!valid.at<std::uint8_t>(y, x)) {
+        c = {255, 0, 255}, ++n_region;
+      } else {
+        c = {160, 160, 160};
+      }
+    }
+  cv::imwrite((d / ("why_" + id + ".png")).string(), why);
+  info["debug_dropped_px"] = {{"lit", n_lit},          {"uniqueness", n_uniq}, {"left_right", n_lr},
+                              {"speckle", n_speckle},  {"sgbm_other", n_other}, {"median_check", n_median},
+                              {"region_filter", n_region}};
 }
 
 }  // namespace
@@ -236,7 +332,9 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   cv::Mat disp, valid;
   disp16.convertTo(disp, CV_32F, 1.0 / 16);
   valid = disp16 >= 0;  // SGBM marks failures (incl. the left-right check) below minDisparity
-  valid &= Lf > 0.01;  // the reference's unlit or masked-out pixels (1 % of its bright end)
+  const cv::Mat lit = Lf > 0.01;  // the reference's unlit or masked-out pixels (1 % of its bright end)
+  valid &= lit;
+  const cv::Mat sgbm_valid = valid.clone();
   info["sgbm_valid_px"] = cv::countNonZero(valid);
   info["lit_px"] = cv::countNonZero(Lf > 0.01);
   const double t_sgbm = msSince(t1);
@@ -248,6 +346,7 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   // their neighbours: off by more than outlier_px from the 5x5 median of
   // the valid disparities (a window mostly invalid has an invalid median).
   std::size_t outliers = 0;
+  cv::Mat median_kept = valid.clone();
   if (opt.outlier_px > 0) {
     cv::Mat dm = disp.clone(), med;
     dm.setTo(-1e4, valid == 0);
@@ -255,6 +354,7 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
     const cv::Mat keep = cv::abs(disp - med) <= opt.outlier_px;
     outliers = static_cast<std::size_t>(cv::countNonZero(valid & ~keep));
     valid &= keep;
+    median_kept = valid.clone();
   }
   info["outliers_rejected"] = outliers;
   std::size_t region_dropped = 0;
@@ -264,13 +364,86 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
   }
   info["region_dropped"] = region_dropped;
   const double t_refine = msSince(t2);
+  if (!opt.debug_dir.empty())
+    writeStereoDebug(opt.debug_dir, ref.id, L8, R8, disp, lit, sgbm_valid, median_kept, valid,
+                     [&](int uniqueness, int lr, int speckle) {
+                       auto s2 = cv::StereoSGBM::create(0, ndisp, bs, 8 * bs * bs, 32 * bs * bs, lr, 31, uniqueness,
+                                                        speckle, 2, cv::StereoSGBM::MODE_SGBM_3WAY);
+                       cv::Mat d;
+                       s2->compute(L8, R8, d);
+                       return cv::Mat(d >= 0);
+                     },
+                     opt, info);
+
+  // Second pass against foreshortening: where the surface is oblique the
+  // two views scale the skin differently along the baseline (the
+  // disparity's gradient), and a fixed window matches neither. The other
+  // image warped by a smooth guess of the first pass's disparities (holes
+  // filled from around them) takes that gradient out, and SGBM searches
+  // only +-warp_pass_px around the guess; the sum is refined and filtered
+  // as above, against the unwarped image.
+  std::size_t first_pass_valid = static_cast<std::size_t>(cv::countNonZero(valid));
+  info["first_pass_valid_px"] = first_pass_valid;
+  info["warp_passes"] = json::array();
+  for (int pass = 0; pass < opt.warp_passes && opt.warp_pass_px > 0 && cv::countNonZero(valid) > 0; ++pass) {
+    const auto tw = std::chrono::steady_clock::now();
+    cv::Mat guess_scale;
+    const cv::Mat guess = fillSmooth(disp, valid, lit, 3.0, guess_scale);
+    cv::Mat wx(Lf.size(), CV_32F), wy(Lf.size(), CV_32F);
+    for (int y = 0; y < Lf.rows; ++y)
+      for (int x = 0; x < Lf.cols; ++x) {
+        wx.at<float>(y, x) = static_cast<float>(x) - guess.at<float>(y, x);
+        wy.at<float>(y, x) = static_cast<float>(y);
+      }
+    cv::Mat Rwarp, Rw8;
+    cv::remap(Rf, Rwarp, wx, wy, cv::INTER_LINEAR, cv::BORDER_CONSTANT, cv::Scalar(0));
+    Rwarp.convertTo(Rw8, CV_8U, 230);
+    const int nd2 = std::max(16, (2 * static_cast<int>(std::ceil(opt.warp_pass_px)) + 15) / 16 * 16);
+    auto sgbm2 = cv::StereoSGBM::create(-nd2 / 2, nd2, bs, 8 * bs * bs, 32 * bs * bs, opt.lr_max_diff, 31,
+                                        opt.uniqueness_ratio, opt.speckle_window, 2, cv::StereoSGBM::MODE_SGBM_3WAY);
+    cv::Mat d2;
+    sgbm2->compute(L8, Rw8, d2);
+    cv::Mat disp2;
+    d2.convertTo(disp2, CV_32F, 1.0 / 16);
+    // Only where the guess rests on matched pixels nearby (its first,
+    // 3 px scale: within about 2 mm on the face); further out it is an
+    // extrapolation, and what matches there is mostly a wrong match.
+    cv::Mat valid2 = (d2 >= -nd2 / 2 * 16) & lit & (guess > 0) & (guess_scale <= 3.0f);
+    disp2 += guess;
+    refineDisparity(Lf, Rf, disp2, valid2, opt.refine_window | 1, opt.subpixel_iterations);
+    std::size_t outliers2 = 0, region2 = 0;
+    if (opt.outlier_px > 0) {
+      cv::Mat dm = disp2.clone(), med;
+      dm.setTo(-1e4, valid2 == 0);
+      cv::medianBlur(dm, med, 5);
+      const cv::Mat keep = cv::abs(disp2 - med) <= opt.outlier_px;
+      outliers2 = static_cast<std::size_t>(cv::countNonZero(valid2 & ~keep));
+      valid2 &= keep;
+    }
+    if (opt.region_step_px > 0 && opt.region_min_fraction > 0) {
+      const auto min_px = static_cast<std::size_t>(opt.region_min_fraction * cv::countNonZero(valid2));
+      region2 = dropSmallRegions(disp2, valid2, opt.region_step_px, std::max<std::size_t>(min_px, 1));
+    }
+    info["warp_passes"].push_back({{"searched_px", nd2 / 2},
+                         {"valid_px", cv::countNonZero(valid2)},
+                         {"outliers_rejected", outliers2},
+                         {"region_dropped", region2},
+                         {"ms", msSince(tw)}});
+    disp = disp2;
+    valid = valid2;
+  }
 
   // Onto the reference's own grid: each pixel's ray into the rectified
   // frame, the disparity there (bilinear over four valid neighbours that
   // agree to a pixel), depth along the rectified axis, back to camera z.
   const auto t3 = std::chrono::steady_clock::now();
   out.depth = cv::Mat(ref.height, ref.width, CV_32FC1, cv::Scalar(0));
-  std::size_t wanted = 0, got = 0, grazing = 0;
+  std::size_t wanted = 0, got = 0, grazing = 0, unmatched = 0, spread = 0;
+  cv::Mat why_dropped;  // debug: on the reference grid, what the triangulation dropped
+  if (!opt.debug_dir.empty()) why_dropped = cv::Mat(ref.height, ref.width, CV_8UC3, cv::Scalar(0, 0, 0));
+  auto mark = [&](int x, int y, cv::Vec3b c) {
+    if (!why_dropped.empty()) why_dropped.at<cv::Vec3b>(y, x) = c;
+  };
   const bool check_view = !ref_normals.empty() && opt.max_view_angle_deg > 0 && opt.max_view_angle_deg < 90;
   const double min_cos = std::cos(opt.max_view_angle_deg * M_PI / 180);
   const cv::Vec3d c_ref = ref.centre(), c_other = other.centre();
@@ -287,11 +460,18 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
       const int u0 = static_cast<int>(std::floor(u)), v0 = static_cast<int>(std::floor(v));
       if (u0 < 0 || v0 < 0 || u0 + 1 >= rw || v0 + 1 >= rh) continue;
       if (!valid.at<std::uint8_t>(v0, u0) || !valid.at<std::uint8_t>(v0, u0 + 1) ||
-          !valid.at<std::uint8_t>(v0 + 1, u0) || !valid.at<std::uint8_t>(v0 + 1, u0 + 1))
+          !valid.at<std::uint8_t>(v0 + 1, u0) || !valid.at<std::uint8_t>(v0 + 1, u0 + 1)) {
+        ++unmatched;
+        mark(x, y, {0, 0, 255});
         continue;
+      }
       const float a = disp.at<float>(v0, u0), b = disp.at<float>(v0, u0 + 1), c = disp.at<float>(v0 + 1, u0),
                   d = disp.at<float>(v0 + 1, u0 + 1);
-      if (std::max({a, b, c, d}) - std::min({a, b, c, d}) > 1.0f) continue;
+      if (std::max({a, b, c, d}) - std::min({a, b, c, d}) > 1.0f) {
+        ++spread;
+        mark(x, y, {0, 255, 255});
+        continue;
+      }
       const double fu = u - u0, fv = v - v0;
       const double dd = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv + dmin;
       if (dd <= 0) continue;
@@ -306,15 +486,21 @@ Result<StereoResult> stereoDepth(const CameraModel& ref, const CameraModel& othe
           const double nn = cv::norm(n);
           if (n.dot(cv::normalize(c_ref - q)) < min_cos * nn || n.dot(cv::normalize(c_other - q)) < min_cos * nn) {
             ++grazing;
+            mark(x, y, {255, 0, 0});
             continue;
           }
         }
       }
       dr[x] = static_cast<float>(p[2]);
       ++got;
+      mark(x, y, {160, 160, 160});
     }
   }
   info["grazing_dropped"] = grazing;
+  info["unmatched_px"] = unmatched;      // a rectified neighbour without a disparity
+  info["spread_dropped"] = spread;       // the four neighbours disagree by more than a pixel
+  if (!why_dropped.empty())
+    cv::imwrite((std::filesystem::path(opt.debug_dir) / ("triangulate_" + ref.id + ".png")).string(), why_dropped);
   info["valid_fraction"] = wanted ? static_cast<double>(got) / static_cast<double>(wanted) : 0.0;
   info["timing_ms"] = {{"rectify", t_rect}, {"sgbm", t_sgbm}, {"subpixel", t_refine}, {"triangulate", msSince(t3)}};
   if (got == 0)

@@ -52,10 +52,20 @@ struct StereoOptions {
   // not matched (the two views foreshorten the skin too differently).
   // Degrees; 0 or 90: off.
   double max_view_angle_deg = 78;
+  // Second pass against foreshortening (stereo.cpp): SGBM again on the
+  // other image warped by the first pass's smoothed disparities, searching
+  // +- this many pixels around them. 0: one pass.
+  double warp_pass_px = 8;
+  int warp_passes = 2;  // each from the last one's disparities (coverage grows from the matched)
   // Match on an image reduced by this (>= 1; 0: auto, so that at most 384
   // disparities are searched: 12 MP sensors match at about 3 MP).
   double downscale = 0;
   int threads = 2;
+  // Diagnosis (POLARIG_STEREO_DEBUG_DIR for reconstructGeometry): when set,
+  // the rectified images, the disparity and a map of which check dropped
+  // each rectified pixel are written there as PNGs, and SGBM is run again
+  // with each of its own checks off to attribute its failures (slow).
+  std::string debug_dir;
 };
 
 struct StereoResult {
@@ -85,8 +95,15 @@ struct RefineOptions {
   // of wavelengths above this (Gaussian sigma = L / 2 pi on the surface) is
   // replaced by the stereo surface's. Millimetres; 0: off.
   double normal_lowpass_mm = 60;
-  int max_iterations = 400;  // conjugate gradient
-  double tolerance = 1e-7;   // relative residual
+  int max_iterations = 400;  // conjugate gradient, per level
+  // The CG stops when the residual means less than this RMS depth error
+  // (micrometres; refine.cpp says how), per level: 1/200 of the 0.1 mm the
+  // refined depth is held to.
+  double tolerance_um = 0.5;
+  // Coarse-to-fine warm start: up to this many levels of 2x2 blocks are
+  // solved first, each coarser solution starting the next finer level's
+  // CG (levels stop below 20 000 pixels). 0: the CG starts from the stereo depth.
+  int coarse_levels = 4;
   // Robust position term: after a first solve, each pixel's position
   // weight becomes lambda / (1 + (r / robust_mm)^2) (Cauchy) with r its
   // distance from the solved surface, and the system is solved again from
