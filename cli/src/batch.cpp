@@ -113,23 +113,12 @@ int runReconstructSessions(Context& ctx, const BatchOptions& opt) {
       if (r) {
         // Geometry after the maps, decided as polarigd's runners decide it
         // (calibrated takes with two cameras); its failure leaves the maps.
-        json geometry;
+        geometry::GeometryOptions g;
+        g.threads = o.threads;
+        g.exr_compression = o.exr_compression;
+        const json geometry = geometry::geometryForTake(t->dir, g);
         std::string said;
-        if (auto skip = geometry::geometrySkipReason(t->dir); !skip) {
-          geometry = {{"error", skip.error().message}};
-        } else if (skip.value()) {
-          geometry = {{"skipped", *skip.value()}};
-        } else {
-          geometry::GeometryOptions g;
-          g.threads = o.threads;
-          g.exr_compression = o.exr_compression;
-          if (auto gr = geometry::reconstructGeometry(t->dir, g)) {
-            geometry = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
-            said = ", geometry in " + fixed(gr->seconds, 2) + " s";
-          } else {
-            geometry = {{"error", gr.error().message}, {"reason", gr.error().reason}};
-          }
-        }
+        if (geometry.contains("seconds")) said = ", geometry in " + fixed(geometry.at("seconds").get<double>(), 2) + " s";
         const bool geometry_failed = geometry.contains("error");
         if (geometry_failed) said = ", geometry failed: " + geometry.at("error").get<std::string>();
         line(*t, !geometry_failed,

@@ -132,26 +132,16 @@ void ReconstructionWorker::run() {
     // event says why, with the maps' outputs.
     nlohmann::json geometry;
     if (r) {
-      auto skip = geometry::geometrySkipReason(job.dir);
-      if (!skip) {
-        geometry = {{"error", skip.error().message}};
-      } else if (skip.value()) {
-        geometry = {{"skipped", *skip.value()}};
-      } else {
-        geometry::GeometryOptions g;
-        g.threads = options.threads;
-        g.exr_compression = options.exr_compression;
-        g.cancel = &cancel_;
-        g.pairs = geometry_pairs_;
-        auto gr = geometry::reconstructGeometry(job.dir, g);
-        if (gr) {
-          geometry = {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
-          spdlog::info("[{}] geometry in {:.2f} s", job.take_id, gr->seconds);
-        } else {
-          geometry = {{"error", gr.error().message}, {"reason", gr.error().reason}};
-          spdlog::error("[{}] geometry failed: {}", job.take_id, gr.error().message);
-        }
-      }
+      geometry::GeometryOptions g;
+      g.threads = options.threads;
+      g.exr_compression = options.exr_compression;
+      g.cancel = &cancel_;
+      g.pairs = geometry_pairs_;
+      geometry = geometry::geometryForTake(job.dir, g);
+      if (geometry.contains("seconds"))
+        spdlog::info("[{}] geometry in {:.2f} s", job.take_id, geometry.at("seconds").get<double>());
+      else if (geometry.contains("error"))
+        spdlog::error("[{}] geometry failed: {}", job.take_id, geometry.at("error").get<std::string>());
     }
     if (r) {
       recordQc(job, qcFromMetrics(r->metrics, r->seconds));

@@ -370,4 +370,13 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
   return outcome;
 }
 
+json geometryForTake(const fs::path& take_dir, const GeometryOptions& options) {
+  auto skip = geometrySkipReason(take_dir, options.require_calibration);
+  if (!skip) return {{"error", skip.error().message}, {"reason", skip.error().reason}};
+  if (skip.value()) return {{"skipped", *skip.value()}};
+  auto gr = reconstructGeometry(take_dir, options);
+  if (!gr) return {{"error", gr.error().message}, {"reason", gr.error().reason}};
+  return {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
+}
+
 }  // namespace polarig::geometry

@@ -179,4 +179,13 @@ Result<std::optional<std::string>> geometrySkipReason(const std::filesystem::pat
 // that do not overlap, missing maps).
 Result<GeometryOutcome> reconstructGeometry(const std::filesystem::path& take_dir, const GeometryOptions& options);
 
+// The one decision whether a take gets geometry, and the geometry when it
+// does, as `polarig reconstruct` and polarigd's reconstruction worker both
+// run it after the maps (calibrated takes with two cameras,
+// options.require_calibration). Returns what reconstruction.completed's
+// and the batch summary's "geometry" carry: {"outputs", "metrics",
+// "seconds"} after a run, {"skipped": why} for a take that has none,
+// {"error": message, "reason"} when it failed (the maps are left as they are).
+nlohmann::json geometryForTake(const std::filesystem::path& take_dir, const GeometryOptions& options);
+
 }  // namespace polarig::geometry
