@@ -103,8 +103,9 @@ int main(int argc, char** argv) {
         if (depth.at<float>(y, x) > 0) depth.at<float>(y, x) += static_cast<float>(g(rng));
     const cv::Mat normals = noisy(v.normal, 1.0, 2);
     // The same system solved cold (CG from the stereo depth) and with the
-    // coarse-to-fine warm start, alternated in one run (the machine's load
-    // changes between runs), with each solution's RMS to the truth depth.
+    // coarse-to-fine warm start, one after the other in one run (compare
+    // them within a run: the machine's load changes between runs), with
+    // each solution's RMS to the truth depth.
     for (const int levels : {0, geometry::RefineOptions{}.coarse_levels}) {
       std::vector<double> total, solve, build, correct, its, cpu, rms;
       json coarse;

@@ -489,6 +489,24 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
     const cv::Mat compared = (mask > 0) & both & (t_mask > 0);
     const double refined_deg = meanAngleDeg(normal, t_normal, compared);
     const double map_deg = meanAngleDeg(map_normal, t_normal, compared);
+    // The floor of the refined normals' error: the truth surface's own
+    // normals by the central differences normal.exr is computed with (over
+    // 2 px they cannot carry relief finer than that, which the per-pixel
+    // truth normals and the specular map do).
+    cv::Mat truth_cd(t_pos.size(), CV_32FC3, cv::Scalar::all(0));
+    for (int y = 1; y + 1 < t_pos.rows; ++y)
+      for (int x = 1; x + 1 < t_pos.cols; ++x) {
+        if (!t_mask.at<std::uint8_t>(y, x - 1) || !t_mask.at<std::uint8_t>(y, x + 1) ||
+            !t_mask.at<std::uint8_t>(y - 1, x) || !t_mask.at<std::uint8_t>(y + 1, x))
+          continue;
+        const cv::Vec3f dx = t_pos.at<cv::Vec3f>(y, x + 1) - t_pos.at<cv::Vec3f>(y, x - 1),
+                        dy = t_pos.at<cv::Vec3f>(y + 1, x) - t_pos.at<cv::Vec3f>(y - 1, x);
+        cv::Vec3f c = dx.cross(dy);  // (z, y, x) channels: orientation fixed below against the truth
+        if (c.dot(t_normal.at<cv::Vec3f>(y, x)) < 0) c = -c;
+        const double len = cv::norm(c);
+        if (len > 0) truth_cd.at<cv::Vec3f>(y, x) = c * static_cast<float>(1 / len);
+      }
+    const double truth_cd_deg = meanAngleDeg(truth_cd, t_normal, compared);
 
     std::printf("%s (with %s), %.0f px of face seen by both, %.3f mm per pixel:\n", ref_id.c_str(), other_id.c_str(),
                 n_both, footprint_mm);
@@ -510,8 +528,9 @@ void GeometryAccuracy::expectGeometryMatchesTruth(const fs::path& take_dir) {
                 re.rms_mm, re.plane_removed_mm, re.lowpass_mm, pos_rms_mm, re.mean_mm, re.median_mm,
                 100 * re.within_1mm);
     std::printf("  normals, mean error: refined surface %.3f deg, specular normal map %.3f deg (ratio %.3f, "
-                "target <= 1.2)\n",
-                refined_deg, map_deg, refined_deg / map_deg);
+                "target <= 1.2); the truth surface's own central-difference normals %.3f deg (ratio %.3f: the "
+                "floor of normal.exr's)\n",
+                refined_deg, map_deg, refined_deg / map_deg, truth_cd_deg, truth_cd_deg / map_deg);
 
     // On the skin face (2026-12-17, docs/reconstruction.md "Geometry"): the
     // holes are where one camera sees the face obliquely (coverage 99 %
