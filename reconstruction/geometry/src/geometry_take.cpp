@@ -328,6 +328,7 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
                      {"block_size", stereo->info.value("block_size", so.block_size)},
                      {"region_step_px", so.region_step_px}, {"region_min_fraction", so.region_min_fraction},
                      {"max_view_angle_deg", so.max_view_angle_deg},
+                     {"warp_pass_px", so.warp_pass_px}, {"warp_passes", so.warp_passes},
                      {"uniqueness_ratio", so.uniqueness_ratio}, {"lr_max_diff", so.lr_max_diff},
                      {"speckle_window", so.speckle_window}, {"subpixel_iterations", so.subpixel_iterations},
                      {"refine_window", so.refine_window}, {"outlier_px", so.outlier_px},
