@@ -262,11 +262,13 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
 
     StereoOptions so = opt.stereo;
     so.threads = opt.threads;
+    if (const char* dbg = std::getenv("POLARIG_STEREO_DEBUG_DIR"); dbg && *dbg && so.debug_dir.empty())
+      so.debug_dir = dbg;
+    RefineOptions ro = opt.refine;
+    ro.threads = opt.threads;
     auto stereo = stereoDepth(ref, other, ref_img.value(), other_img.value(), mask.value(), so, normals.value());
     if (!stereo) return std::move(stereo).error();
     if (auto e = cancelled()) return std::move(*e);
-    RefineOptions ro = opt.refine;
-    ro.threads = opt.threads;
     auto refined = refineDepth(ref, stereo->depth, normals.value(), ro);
     if (!refined) return std::move(refined).error();
     if (auto e = cancelled()) return std::move(*e);
@@ -326,13 +328,16 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
                      {"block_size", stereo->info.value("block_size", so.block_size)},
                      {"region_step_px", so.region_step_px}, {"region_min_fraction", so.region_min_fraction},
                      {"max_view_angle_deg", so.max_view_angle_deg},
+                     {"warp_pass_px", so.warp_pass_px}, {"warp_passes", so.warp_passes},
                      {"uniqueness_ratio", so.uniqueness_ratio}, {"lr_max_diff", so.lr_max_diff},
                      {"speckle_window", so.speckle_window}, {"subpixel_iterations", so.subpixel_iterations},
                      {"refine_window", so.refine_window}, {"outlier_px", so.outlier_px},
                      {"downscale", so.downscale}}},
                    {"refine",
                     {{"lambda", ro.lambda}, {"normal_lowpass_mm", ro.normal_lowpass_mm},
-                     {"max_iterations", ro.max_iterations}, {"tolerance", ro.tolerance}}},
+                     {"max_iterations", ro.max_iterations}, {"tolerance_um", ro.tolerance_um},
+                     {"coarse_levels", ro.coarse_levels}, {"robust_mm", ro.robust_mm},
+                     {"robust_rounds", ro.robust_rounds}}},
                    {"exr_compression", opt.exr_compression}}},
                  {"stereo", stereo->info},
                  {"refine", refined->info},
@@ -364,6 +369,15 @@ Result<GeometryOutcome> reconstructGeometry(const fs::path& take_dir_in, const G
   if (Status st = syncDirectory(out_root); !st) return std::move(st).error();
   outcome.seconds = msSince(t0) / 1000.0;
   return outcome;
+}
+
+json geometryForTake(const fs::path& take_dir, const GeometryOptions& options) {
+  auto skip = geometrySkipReason(take_dir, options.require_calibration);
+  if (!skip) return {{"error", skip.error().message}, {"reason", skip.error().reason}};
+  if (skip.value()) return {{"skipped", *skip.value()}};
+  auto gr = reconstructGeometry(take_dir, options);
+  if (!gr) return {{"error", gr.error().message}, {"reason", gr.error().reason}};
+  return {{"outputs", gr->outputs}, {"metrics", gr->metrics}, {"seconds", gr->seconds}};
 }
 
 }  // namespace polarig::geometry
