@@ -476,6 +476,7 @@ RigConfig parseRig(const std::string& text, const std::string& source, const fs:
     rig.server.login_timeout_s = s.num("login_timeout_s", 10.0, 0.1, 3600.0);
     rig.server.max_connections = static_cast<std::size_t>(s.integer("max_connections", 128, 1, 10'000));
     rig.server.event_buffer = static_cast<std::size_t>(s.integer("event_buffer", 1024, 16, 1'000'000));
+    rig.server.io_nice = static_cast<int>(s.integer("io_nice", rig.server.io_nice, -20, 19));
     s.noOthers();
   }
   if (top.has("auth")) {

@@ -245,6 +245,7 @@ int main(int argc, char** argv) {
   sopts.socket_path = socket_path;
   sopts.event_buffer = cfg.server.event_buffer;
   sopts.max_connections = cfg.server.max_connections;
+  sopts.io_nice = cfg.server.io_nice;
   auto toListen = [](const config::ListenAddress& a) { return protocol::ListenAddress{a.host, a.port, a.field}; };
   if (cfg.server.tcp) sopts.tcp = toListen(*cfg.server.tcp);
   if (cfg.server.http) sopts.http = toListen(*cfg.server.http);

@@ -5,7 +5,9 @@
 #include "polarig/protocol/server.h"
 
 #include <fcntl.h>
+#include <sys/resource.h>
 #include <sys/socket.h>
+#include <sys/syscall.h>
 #include <sys/stat.h>
 #include <sys/un.h>
 #include <unistd.h>
@@ -728,6 +730,13 @@ void Core::start() {
   if (tcp_acceptor_) acceptTcp();
   if (http_acceptor_) acceptHttp();
   thread_ = std::thread([this] {
+    if (options_.io_nice != 0) {
+      // Linux: a thread's nice value is per thread (its tid as the "process").
+      if (::setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), options_.io_nice) != 0)
+        spdlog::info("protocol: I/O thread stays at the process's nice value ({}: {}); server.io_nice {} "
+                     "needs CAP_SYS_NICE or RLIMIT_NICE",
+                     ::getpriority(PRIO_PROCESS, 0), std::strerror(errno), options_.io_nice);
+    }
     for (;;) {
       try {
         io_.run();

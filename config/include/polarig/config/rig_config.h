@@ -64,6 +64,7 @@ struct ServerConfig {
   double login_timeout_s = 10;
   std::size_t max_connections = 128;  // per listener
   std::size_t event_buffer = 1024;
+  int io_nice = 0;  // the server I/O thread's nice value, best effort (docs/config.md)
 };
 
 struct AuthConfig {

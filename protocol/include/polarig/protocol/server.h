@@ -104,6 +104,10 @@ struct ServerOptions {
   std::size_t event_history = 1000;       // recent events kept for events.history (0: none)
   std::size_t max_connections = 128;
   std::size_t max_pending_bytes = 16 << 20;  // unwritten responses; beyond: close
+  // Nice value of the I/O thread (-20..19), best effort (lowering it needs
+  // CAP_SYS_NICE or RLIMIT_NICE): answers wait less for CPU behind storage
+  // encoders and other normal work. 0 leaves it as the process is.
+  int io_nice = 0;
 
   // Network listeners (PROTOCOL.md 1.1 "Transport"); absent: off.
   std::optional<ListenAddress> tcp;   // line-delimited, as the Unix socket
