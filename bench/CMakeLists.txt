@@ -6,7 +6,7 @@ foreach(b sequencer_bench frame_path_bench recon_bench sim_render_bench)
     CLI11::CLI11 spdlog::spdlog polarig_warnings)
   set_target_properties(${b} PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/bin)
 endforeach()
-target_link_libraries(recon_bench PRIVATE polarig_reconstruction opencv_imgcodecs)
+target_link_libraries(recon_bench PRIVATE polarig_reconstruction opencv_imgcodecs opencv_imgproc)
 
 # An accuracy study (prints errors, not times): docs/reconstruction.md "Denoising".
 add_executable(recon_filter_study recon_filter_study.cpp)

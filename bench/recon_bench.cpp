@@ -30,16 +30,32 @@
 #include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "bench_util.h"
 #include "polarig/common/files.h"
 #include "polarig/reconstruction/reconstruct.h"
+#include "../reconstruction/src/adaptive_filter.h"
+#include "../reconstruction/src/gaussian.h"
 
 using namespace polarig;
 using namespace polarig::reconstruction;
 namespace fs = std::filesystem;
 
 namespace {
+
+// "load 1.23": the 1-minute load average, printed beside every figure (the
+// machine is shared; absolute figures under load are inflated).
+std::string loadNow() {
+  double l = -1;
+  if (FILE* f = std::fopen("/proc/loadavg", "r")) {
+    if (std::fscanf(f, "%lf", &l) != 1) l = -1;
+    std::fclose(f);
+  }
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "load %.2f", l);
+  return buf;
+}
 
 double nowMs() {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
@@ -224,14 +240,16 @@ int main(int argc, char** argv) {
   std::string exr = ReconOptions{}.exr_compression;  // the library default
   app.add_option("--exr", exr, "EXR compression for the I/O figure: none, rle (default), zips, zip, piz");
   app.add_option("--dir", dir, "where the take is written for the I/O figure");
+  bool baseline = false;
+  app.add_flag("--baseline", baseline, "also time the OpenCV path of before 2026-12-17 (about 20 s a run)");
   CLI11_PARSE(app, argc, argv);
 
   const CameraInfo cam = camera(width, height);
   std::printf("reconstruction benchmark: 1 camera %dx%d (%.1f MP), 12 bit, polarized-gradient-15 (15 shots), %d threads\n",
               width, height, width * height / 1e6, threads);
   std::printf("machine: %s\n", bench::machineLine().c_str());
-  std::printf("command: %s --runs %d --threads %d --width %d --height %d --exr %s\n", argv[0], runs, threads, width,
-              height, exr.c_str());
+  std::printf("command: %s --runs %d --threads %d --width %d --height %d --exr %s%s   [%s]\n", argv[0], runs, threads,
+              width, height, exr.c_str(), baseline ? " --baseline" : "", loadNow().c_str());
   const double r0 = nowMs();
   const auto shots = renderSphere(cam);
   std::printf("rendered the take in %.0f ms\n", nowMs() - r0);
@@ -239,7 +257,7 @@ int main(int argc, char** argv) {
   ReconOptions opt;
   opt.threads = threads;
   opt.exr_compression = exr;
-  std::vector<double> per_pixel, filter, motion, wall, cold;
+  std::vector<double> per_pixel, filter, choice, motion, wall, cold;
   CameraMaps maps;  // reused across runs, as a long-lived worker would
   for (int i = 0; i < runs + 1; ++i) {
     const double t0 = nowMs();
@@ -257,6 +275,7 @@ int main(int argc, char** argv) {
     per_pixel.push_back(maps.info["timing"]["per_pixel_ms"].get<double>());
     motion.push_back(maps.info["timing"]["motion_ms"].get<double>());
     filter.push_back(maps.info["timing"]["normal_filter_ms"].get<double>());
+    choice.push_back(maps.info["timing"]["width_choice_ms"].get<double>());
   }
   {
     std::vector<double> fresh;
@@ -275,13 +294,50 @@ int main(int argc, char** argv) {
   const double bound_ms = bytes / (bw * 1e6);
   std::printf("memcpy bandwidth (512 MiB, read+write counted): %.2f GB/s\n", bw);
   std::printf("per-pixel work: %.1f MB read+written, bound %.1f ms\n", bytes / 1e6, bound_ms);
-  std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f\n", bench::median(per_pixel),
-              bench::median(per_pixel) / bound_ms);
-  std::printf("normal filters (widths chosen per take, %.2f / %.2f px):  median %.1f ms\n",
+  std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f   [%s]\n", bench::median(per_pixel),
+              bench::median(per_pixel) / bound_ms, loadNow().c_str());
+  std::printf("normal filters (widths chosen per take, %.2f / %.2f px):  median %.1f ms, of which choosing the widths %.1f ms   [%s]\n",
               maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>(),
-              maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter));
-  std::printf("motion check:                 median %.1f ms\n", bench::median(motion));
-  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)\n", bench::median(wall));
+              maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter),
+              bench::median(choice), loadNow().c_str());
+  std::printf("motion check:                 median %.1f ms   [%s]\n", bench::median(motion), loadNow().c_str());
+  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)   [%s]\n",
+              bench::median(wall), loadNow().c_str());
+  {
+    // The wide Gaussian against the direct one it replaced, on this take's
+    // specular vectors (unnormalised: the filter's real input), alternated.
+    ReconOptions raw = opt;
+    raw.specular_normal_sigma_px = 0;
+    raw.diffuse_normal_sigma_px = 0;
+    raw.specular_exponent = false;
+    CameraMaps unfiltered;
+    if (!reconstructCameraInto(cam, shots, {}, raw, unfiltered)) return 1;
+    const double sigma = maps.info["parameters"]["specular_normal_sigma_px"].get<double>();
+    std::vector<double> half_res, direct;
+    cv::Mat out;
+    for (int i = 0; i < std::max(3, runs); ++i) {
+      double t0 = nowMs();
+      reconstruction::detail::gaussianFilter(unfiltered.normal_specular, out, sigma, threads);
+      half_res.push_back(nowMs() - t0);
+      const int r = reconstruction::detail::kernelRadius(sigma);
+      t0 = nowMs();
+      std::vector<std::thread> pool;
+      cv::Mat d(unfiltered.normal_specular.size(), CV_32FC3);
+      for (int t = 0; t < threads; ++t)
+        pool.emplace_back([&, t] {
+          const int y0 = d.rows * t / threads, y1 = d.rows * (t + 1) / threads;
+          cv::Mat band = d.rowRange(y0, y1);
+          cv::GaussianBlur(unfiltered.normal_specular.rowRange(y0, y1), band, cv::Size(2 * r + 1, 2 * r + 1), sigma,
+                           sigma, cv::BORDER_REPLICATE);
+        });
+      for (auto& th : pool) th.join();
+      direct.push_back(nowMs() - t0);
+    }
+    std::printf("one map's Gaussian at %.2f px: %s %.1f ms, direct %d taps %.1f ms, ratio %.2f   [%s]\n", sigma,
+                sigma >= reconstruction::detail::kWideSigmaPx ? "half-resolution" : "direct (narrow)",
+                bench::median(half_res), 2 * reconstruction::detail::kernelRadius(sigma) + 1, bench::median(direct),
+                bench::median(direct) / bench::median(half_res), loadNow().c_str());
+  }
 
   // With I/O: the take on disk, then reconstructTake (decode, compute, write
   // EXR/PNG, flush every file and the directories), alternated with the
@@ -316,12 +372,14 @@ int main(int argc, char** argv) {
     return true;
   };
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
-    auto b = openCvPath(dir, cam, shots, opt);
-    if (!b) {
-      std::fprintf(stderr, "OpenCV path failed\n");
-      return 1;
+    if (baseline) {
+      auto b = openCvPath(dir, cam, shots, opt);
+      if (!b) {
+        std::fprintf(stderr, "OpenCV path failed\n");
+        return 1;
+      }
+      before_t.push_back(*b);
     }
-    before_t.push_back(*b);
     if (!takeOnce(now_t)) return 1;
   }
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
@@ -338,15 +396,15 @@ int main(int argc, char** argv) {
       comp.push_back(t.compute);
       wr.push_back(t.write);
     }
-    std::printf("%-44s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync %5.0f)\n", name,
-                bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr));
+    std::printf("%-44s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync %5.0f)   [%s]\n", name,
+                bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr), loadNow().c_str());
     return bench::median(tot);
   };
-  const double before_ms = row("before: OpenCV path, EXR zip", before_t);
+  const double before_ms = baseline ? row("before: OpenCV path, EXR zip", before_t) : 0;
   const double now_ms = row(("reconstructTake, EXR " + exr + ", frames cached").c_str(), now_t);
   const double cold_ms = row(("reconstructTake, EXR " + exr + ", frames from disk").c_str(), cold_t);
-  std::printf("end to end ratio before / now: %.2f; outputs %.1f MB; filters chosen %.2f / %.2f px\n",
-              before_ms / now_ms, out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),
+  if (baseline) std::printf("end to end ratio before / now: %.2f\n", before_ms / now_ms);
+  std::printf("outputs %.1f MB; filters chosen %.2f / %.2f px\n", out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),
               chosen.at("parameters").value("specular_normal_sigma_px", -1.0));
   fs::remove_all(dir);
   std::printf("result: compute %s (target <= 300 ms), end to end %s (target <= 1500 ms; frames from disk %s)\n",

@@ -3,6 +3,7 @@
 # daemon code, so offline tools can use it on its own.
 add_library(polarig_reconstruction STATIC
   src/adaptive_filter.cpp
+  src/gaussian.cpp
   src/map_io.cpp
   src/plan.cpp
   src/recon_camera.cpp
@@ -17,5 +18,5 @@ target_link_libraries(polarig_reconstruction
 # is a known multiple of the vector width (the "very cheap" cost model);
 # -O3 lets it vectorise our row chunks, and -fno-math-errno lets sqrt become
 # one instruction instead of a call that sets errno.
-set_source_files_properties(src/recon_camera.cpp PROPERTIES COMPILE_OPTIONS "-O3;-fno-math-errno")
+set_source_files_properties(src/recon_camera.cpp src/gaussian.cpp PROPERTIES COMPILE_OPTIONS "-O3;-fno-math-errno")
 add_subdirectory(geometry)

@@ -110,10 +110,14 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
       const cv::Rect inner(core.x - padded.x, core.y - padded.y, core.width, core.height);
       const cv::Mat tile = vectors(padded);
       mask(padded).convertTo(tile_m, CV_32F, 1.0 / 255);
+      // Filtered only at the core: an ROI's filter reads its neighbours
+      // from the parent (the padded tile), so this equals filtering the
+      // padded tile and cutting out the core, at (48 / 78)^2 of the work.
+      const cv::Mat tile_core = tile(inner), tile_m_core = tile_m(inner);
       const int r = kernelRadius(wide);
       const cv::Size wk(2 * r + 1, 2 * r + 1);
-      cv::GaussianBlur(tile, smooth, wk, wide, wide, cv::BORDER_REPLICATE);
-      cv::GaussianBlur(tile_m, smooth_m, wk, wide, wide, cv::BORDER_REPLICATE);
+      cv::GaussianBlur(tile_core, smooth, wk, wide, wide, cv::BORDER_REPLICATE);
+      cv::GaussianBlur(tile_m_core, smooth_m, wk, wide, wide, cv::BORDER_REPLICATE);
       // Per evaluated pixel (every valid one: the mask's edge counts, where a
       // wide filter mixes in the far side of the limb): u (unit, from the
       // wide smooth), w = 1 / L^2 with L the local mean length (normalised
@@ -126,8 +130,8 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
       double tile_trace = 0;
       for (int y = 0; y < core.height; ++y) {
         const std::uint8_t* mrow = mask.ptr<std::uint8_t>(core.y + y) + core.x;
-        const float* sm = smooth.ptr<float>(inner.y + y) + 3 * inner.x;
-        const float* smm = smooth_m.ptr<float>(inner.y + y) + inner.x;
+        const float* sm = smooth.ptr<float>(y);
+        const float* smm = smooth_m.ptr<float>(y);
         for (int x = 0; x < core.width; ++x) {
           if (!mrow[x] || !(smm[x] > 0)) continue;
           const double v[3] = {sm[3 * x + 2], sm[3 * x + 1], sm[3 * x + 0]};
@@ -164,14 +168,14 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
         const double sg = family[c];
         const int rc = kernelRadius(sg);
         const cv::Size kc(2 * rc + 1, 2 * rc + 1);
-        cv::GaussianBlur(tile, filtered, kc, sg, sg, cv::BORDER_REPLICATE);
-        cv::GaussianBlur(tile_m, filtered_m, kc, sg, sg, cv::BORDER_REPLICATE);
+        cv::GaussianBlur(tile_core, filtered, kc, sg, sg, cv::BORDER_REPLICATE);
+        cv::GaussianBlur(tile_m_core, filtered_m, kc, sg, sg, cv::BORDER_REPLICATE);
         // f = H y / H m, linear in y (the mask is not noise): df_i/dy_i = h0 / m_i.
         double acc = 0;
         for (const Px& p : px) {
           const float* yv = tile.ptr<float>(p.y) + 3 * p.x;
-          const float* fv = filtered.ptr<float>(p.y) + 3 * p.x;
-          const double ms = filtered_m.at<float>(p.y, p.x);
+          const float* fv = filtered.ptr<float>(p.y - inner.y) + 3 * (p.x - inner.x);
+          const double ms = filtered_m.at<float>(p.y - inner.y, p.x - inner.x);
           if (!(ms > 0)) continue;
           const double e[3] = {yv[2] - fv[2] / ms, yv[1] - fv[1] / ms, yv[0] - fv[0] / ms};
           const double along = e[0] * p.u[0] + e[1] * p.u[1] + e[2] * p.u[2];

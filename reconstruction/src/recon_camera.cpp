@@ -16,6 +16,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "adaptive_filter.h"
+#include "gaussian.h"
 #include "specular_exponent.h"
 #include "plan.h"
 #include "polarig/reconstruction/undistort.h"
@@ -352,23 +353,14 @@ void parallelRows(int height, int threads, F&& f) {
 // the filter is a signal-weighted mean of directions that invalid pixels and
 // the background do not reach; only the direction is kept, so the weights
 // need no renormalising. Albedo maps are not filtered.
-// OpenCV's filter is single-threaded here; each thread filters a band of rows
-// into `scratch` (a band ROI reads its neighbour rows from the parent image,
-// so the result equals one whole-image pass). The kernel is cut at 2.5 sigma
-// (OpenCV's default for float images is 4 sigma: ~30 % more work for weights
-// below 1 %).
+// The Gaussian is gaussian.h's: direct, cut at 2.5 sigma (OpenCV's default
+// for float images is 4 sigma: ~30 % more work for weights below 1 %), and
+// through a half-resolution grid from 3 px on.
 void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, double sigma_px, bool half_vector,
                    const Params& p, int threads) {
   const cv::Mat* source = &vectors;
   if (sigma_px > 0) {
-    scratch.create(vectors.size(), vectors.type());
-    const int radius = static_cast<int>(std::ceil(2.5 * sigma_px));
-    const cv::Size ksize(2 * radius + 1, 2 * radius + 1);
-    parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
-      if (y1 <= y0) return;
-      cv::Mat out = scratch.rowRange(y0, y1);
-      cv::GaussianBlur(vectors.rowRange(y0, y1), out, ksize, sigma_px, sigma_px, cv::BORDER_REPLICATE);
-    });
+    detail::gaussianFilter(vectors, scratch, sigma_px, threads);
     source = &scratch;
   }
   parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
@@ -746,6 +738,7 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   noise.inv_epd = p.inv_epd;
   noise.read_var = dark ? static_cast<float>(rn * rn) : p.rn2;
   json filters = json::object();
+  double width_choice_ms = 0;
   auto filterMap = [&](const char* name, cv::Mat& vectors, const std::array<Lin, 3>& num,
                        const std::optional<double>& fixed, bool half_vector) {
     double sigma = fixed ? *fixed : 0.0;
@@ -754,7 +747,9 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
       if (prefiltered && !(half_vector ? opt.specular_normal_sigma_px : opt.diffuse_normal_sigma_px))
         filters[name]["note"] = "smooth_sigma_px set: noise correlated between pixels, width not estimated";
     } else {
+      const double c0 = nowMs();
       detail::WidthChoice c = detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads);
+      width_choice_ms += nowMs() - c0;
       sigma = c.sigma_px;
       filters[name] = std::move(c.info);
     }
@@ -833,7 +828,8 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                  {"motion_retake_threshold", opt.motion_retake_threshold},
                  {"threads", threads}}},
                {"metrics", metrics},
-               {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter}, {"motion_ms", t2 - t1}}}};
+               {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter},
+                 {"width_choice_ms", width_choice_ms}, {"motion_ms", t2 - t1}}}};
   if (p.exponent) {
     maps.info["methods"]["specular_exponent"] = exponent_info;
   } else if (plan.specular) {

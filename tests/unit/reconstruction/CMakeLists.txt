@@ -1,5 +1,5 @@
 polarig_add_test(reconstruction_tests
-  SOURCES analytic_test.cpp map_io_test.cpp take_test.cpp
+  SOURCES analytic_test.cpp gaussian_test.cpp map_io_test.cpp take_test.cpp
   LIBS polarig_reconstruction opencv_core opencv_imgcodecs Eigen3::Eigen nlohmann_json::nlohmann_json)
 target_compile_definitions(reconstruction_tests PRIVATE POLARIG_CLI_BINARY="$<TARGET_FILE:polarig>")
 add_dependencies(reconstruction_tests polarig)
