@@ -17,6 +17,7 @@
 
 #include "adaptive_filter.h"
 #include "gaussian.h"
+#include "staged.h"
 #include "specular_exponent.h"
 #include "plan.h"
 #include "polarig/reconstruction/undistort.h"
@@ -544,6 +545,12 @@ Result<CameraMaps> reconstructCamera(const CameraInfo& cam, const std::vector<Sh
 
 Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
                              const std::vector<Vec3>& leds, const ReconOptions& opt, CameraMaps& maps) {
+  return detail::reconstructCameraStaged(cam, shots, leds, opt, maps, {});
+}
+
+Status detail::reconstructCameraStaged(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
+                                       const std::vector<Vec3>& leds, const ReconOptions& opt, CameraMaps& maps,
+                                       const std::function<void(MapsReady)>& ready) {
   const double t0 = nowMs();
   if (shots.empty()) return paramError("shots", "no_shots", "camera " + cam.id + ": no shots to reconstruct");
   for (const ShotFrame& s : shots) {
@@ -730,6 +737,16 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
     counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, mine, w, maxv, y0, y1);
   });
   for (std::size_t t = 1; t < block_sums.size(); ++t) block_sums[0] += block_sums[t];
+  // The albedos and the mask are final: a caller may start writing them
+  // while the normals are filtered. The exponent needs only the block sums.
+  if (ready) ready(detail::MapsReady::Albedos);
+  json exponent_info;
+  if (p.exponent) {
+    exponent_info = detail::estimateExponent(block_sums[0], maps.mask, maps.specular_exponent);
+  } else {
+    maps.specular_exponent.release();
+  }
+  if (ready) ready(detail::MapsReady::SpecularExponent);
   const double t_filter = nowMs();
   detail::NoiseModel noise;
   noise.images = &images;
@@ -759,15 +776,11 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   double sigma_d = 0, sigma_s = 0;
   if (diffuse && p.defer_diffuse) sigma_d = filterMap("diffuse", maps.normal_diffuse, plan.diffuse_num, fixed_d, false);
   else if (diffuse) filters["diffuse"] = {{"method", "fixed"}, {"sigma_px", 0}};
+  if (ready) ready(detail::MapsReady::DiffuseNormals);
   if (plan.specular && p.defer_specular)
     sigma_s = filterMap("specular", maps.normal_specular, plan.specular_num, fixed_s, true);
   else if (plan.specular) filters["specular"] = {{"method", "fixed"}, {"sigma_px", 0}};
-  json exponent_info;
-  if (p.exponent) {
-    exponent_info = detail::estimateExponent(block_sums[0], maps.mask, maps.specular_exponent);
-  } else {
-    maps.specular_exponent.release();
-  }
+  if (ready) ready(detail::MapsReady::SpecularNormals);
   const double t1 = nowMs();
   Counts c;
   for (const Counts& x : counts) {

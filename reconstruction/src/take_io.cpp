@@ -7,12 +7,15 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
+#include <deque>
 #include <cmath>
 #include <cstring>
 #include <fstream>
 #include <functional>
 #include <optional>
 #include <map>
+#include <mutex>
 #include <thread>
 #include <type_traits>
 
@@ -21,6 +24,7 @@
 
 #include "polarig/common/files.h"
 #include "map_io.h"
+#include "staged.h"
 #include "polarig/reconstruction/reconstruct.h"
 
 namespace polarig::reconstruction {
@@ -358,71 +362,113 @@ Result<fs::path> makeTempDir(const fs::path& recon, const std::string& camera) {
   return fs::path(tmpl);
 }
 
-// Writes one camera's maps into `dir` (a fresh temporary directory), every
-// file flushed to disk, then the directory. The files are independent jobs on
-// `threads` threads, largest first (the two normal maps, 144 MB each at
-// 12 MP, take most of the time; the previews and the sheet fill the gaps).
-Result<json> writeCamera(const fs::path& dir, const CameraMaps& maps, const std::vector<ShotFrame>& shots,
-                         const CameraInfo& cam, const ReconOptions& opt, json info) {
-  auto comp = detail::exrCompressionId(opt.exr_compression);
-  if (!comp) return std::move(comp).error();
+// Writes one camera's files into `dir` (a fresh temporary directory) on
+// `threads` threads of its own, each file flushed to disk as it is written,
+// while the camera is still being computed: jobs are added as their maps
+// become final (the albedos, the mask and the exponent map while the normals
+// are filtered; the contact sheet as soon as the frames are decoded), so the
+// disk's writeback overlaps the compute. finish() waits for every job.
+class CameraWriter {
+ public:
+  CameraWriter(fs::path dir, int threads) : dir_(std::move(dir)) {
+    for (int t = 0; t < std::max(1, threads); ++t) pool_.emplace_back([this] { work(); });
+  }
+  // Without finish() (an error or a cancel): the jobs not yet started are dropped.
+  ~CameraWriter() { close(true); }
+  CameraWriter(const CameraWriter&) = delete;
+  CameraWriter& operator=(const CameraWriter&) = delete;
+
+  void add(std::string key, std::string name, std::function<Status(const fs::path&)> write) {
+    {
+      std::lock_guard lock(mu_);
+      files_[key] = name;
+      jobs_.push_back({std::move(name), std::move(write)});
+    }
+    cv_.notify_one();
+  }
+  // Every job written (or the first error); the file names by key.
+  Result<json> finish() {
+    close();
+    if (error_) return *error_;
+    return files_;
+  }
+
+ private:
   struct Job {
-    std::string key, name;
+    std::string name;
     std::function<Status(const fs::path&)> write;
   };
-  std::vector<Job> jobs;
-  const std::pair<const char*, const cv::Mat*> exrs[] = {{"normal_diffuse", &maps.normal_diffuse},
-                                                         {"normal_specular", &maps.normal_specular},
-                                                         {"albedo_diffuse", &maps.albedo_diffuse},
-                                                         {"albedo_specular", &maps.albedo_specular},
-                                                         {"specular_exponent", &maps.specular_exponent}};
-  const int compression = comp.value();
+  void close(bool drop_pending = false) {
+    {
+      std::lock_guard lock(mu_);
+      closed_ = true;
+      if (drop_pending) jobs_.clear();
+    }
+    cv_.notify_all();
+    for (auto& t : pool_)
+      if (t.joinable()) t.join();
+  }
+  void work() {
+    for (;;) {
+      Job job;
+      {
+        std::unique_lock lock(mu_);
+        // The producer always closes the queue (destructor); the timeout
+        // only bounds each wait.
+        while (jobs_.empty() && !closed_) cv_.wait_for(lock, std::chrono::seconds(1));
+        if (jobs_.empty()) return;
+        job = std::move(jobs_.front());
+        jobs_.pop_front();
+      }
+      std::optional<Error> err;
+      try {
+        Status st = job.write(dir_ / job.name);
+        if (!st) err = std::move(st).error();
+      } catch (const cv::Exception& e) {
+        err = makeError(ErrorCode::Internal, "encode_failed", job.name + ": " + e.what());
+      }
+      if (err) {
+        std::lock_guard lock(mu_);
+        if (!error_) error_ = std::move(err);
+      }
+    }
+  }
+
+  fs::path dir_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<Job> jobs_;
+  bool closed_ = false;
+  json files_ = json::object();
+  std::optional<Error> error_;
+  std::vector<std::thread> pool_;
+};
+
+// The files of the maps `stage` made final, added to `writer`.
+void addStageFiles(CameraWriter& writer, detail::MapsReady stage, const CameraMaps& maps, const ReconOptions& opt,
+                   int compression) {
+  using detail::MapsReady;
+  std::vector<std::pair<const char*, const cv::Mat*>> exrs;
+  switch (stage) {
+    case MapsReady::Albedos:
+      exrs = {{"albedo_diffuse", &maps.albedo_diffuse}, {"albedo_specular", &maps.albedo_specular}};
+      writer.add("mask", "mask.png", [&maps](const fs::path& p) { return writePng(p, maps.mask); });
+      break;
+    case MapsReady::SpecularExponent: exrs = {{"specular_exponent", &maps.specular_exponent}}; break;
+    case MapsReady::DiffuseNormals: exrs = {{"normal_diffuse", &maps.normal_diffuse}}; break;
+    case MapsReady::SpecularNormals: exrs = {{"normal_specular", &maps.normal_specular}}; break;
+  }
+  const int mw = std::max(16, opt.preview_max_width);
   for (const auto& [key, mat] : exrs) {
     if (mat->empty()) continue;
     const cv::Mat* m = mat;
-    jobs.push_back({key, std::string(key) + ".exr",
-                    [m, compression](const fs::path& p) { return detail::writeExrFloat(p, *m, compression); }});
+    writer.add(key, std::string(key) + ".exr",
+               [m, compression](const fs::path& p) { return detail::writeExrFloat(p, *m, compression); });
+    if (opt.previews)
+      writer.add(std::string(key) + "_preview", std::string(key) + ".png", [m, &maps, mw](const fs::path& p) {
+        return writePng(p, m->channels() == 3 ? normalPreview(*m, maps.mask, mw) : albedoPreview(*m, maps.mask, mw));
+      });
   }
-  jobs.push_back({"mask", "mask.png", [&](const fs::path& p) { return writePng(p, maps.mask); }});
-  if (opt.previews) {
-    const int mw = std::max(16, opt.preview_max_width);
-    for (const auto& [key, mat] : exrs) {
-      if (mat->empty()) continue;
-      const cv::Mat* m = mat;
-      jobs.push_back({std::string(key) + "_preview", std::string(key) + ".png", [m, &maps, mw](const fs::path& p) {
-                        return writePng(p, m->channels() == 3 ? normalPreview(*m, maps.mask, mw)
-                                                              : albedoPreview(*m, maps.mask, mw));
-                      }});
-    }
-    jobs.push_back({"contact_sheet", "contact_sheet.png",
-                    [&](const fs::path& p) { return writePng(p, contactSheet(shots, cam)); }});
-  }
-  std::vector<std::optional<Error>> errors(jobs.size());
-  std::atomic<std::size_t> next{0};
-  auto work = [&] {
-    for (std::size_t i; (i = next.fetch_add(1)) < jobs.size();) {
-      try {
-        Status st = jobs[i].write(dir / jobs[i].name);
-        if (!st) errors[i] = std::move(st).error();
-      } catch (const cv::Exception& e) {
-        errors[i] = makeError(ErrorCode::Internal, "encode_failed", jobs[i].name + ": " + e.what());
-      }
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 1; t < std::max(1, opt.threads); ++t) pool.emplace_back(work);
-  work();
-  for (auto& t : pool) t.join();
-  for (auto& e : errors)
-    if (e) return std::move(*e);
-  json files = json::object();
-  for (const Job& j : jobs) files[j.key] = j.name;
-  files["recon"] = "recon.json";
-  info["outputs"] = files;
-  info["parameters"]["exr_compression"] = opt.exr_compression;
-  if (Status st = detail::writeSynced(dir / "recon.json", info.dump(2) + "\n"); !st) return std::move(st).error();
-  if (Status st = syncDirectory(dir); !st) return std::move(st).error();
-  return files;
 }
 
 // Removes the temporary directories unless released (error paths).
@@ -475,7 +521,9 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
   outcome.metrics = {{"cameras", json::object()}, {"retake_advised", false}, {"reasons", json::array()},
                      {"motion_score", nullptr}};
   const int threads = std::max(1, opt.threads);
-  if (auto comp = detail::exrCompressionId(opt.exr_compression); !comp) return std::move(comp).error();
+  auto comp = detail::exrCompressionId(opt.exr_compression);
+  if (!comp) return std::move(comp).error();
+  const int compression = comp.value();
   CameraMaps maps_buf;
   auto cancelled = [&]() -> std::optional<Error> {
     if (opt.cancel && opt.cancel->load())
@@ -507,17 +555,31 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
     for (auto& e : errors)
       if (e) return std::move(*e);
     const double c1 = nowMs();
+    double compute_ms = 0;
 
-    // One CameraMaps for every camera: same-sized cameras reuse its buffers.
+    // One CameraMaps for every camera: same-sized cameras reuse its buffers
+    // (the writer of the one before has finished with them).
     if (auto e = cancelled()) return std::move(*e);
-    if (Status st = reconstructCameraInto(cam, shots, in.leds, opt, maps_buf); !st) return std::move(st).error();
-    if (auto e = cancelled()) return std::move(*e);
-    const CameraMaps* maps = &maps_buf;
-    const double c2 = nowMs();
-
     auto tmp = makeTempDir(recon, cam.id);
     if (!tmp) return std::move(tmp).error();
     temps.add(tmp.value());
+    std::optional<Result<json>> written;
+    {
+      CameraWriter writer(tmp.value(), threads);
+      if (opt.previews)
+        writer.add("contact_sheet", "contact_sheet.png",
+                   [&shots, &cam](const fs::path& p) { return writePng(p, contactSheet(shots, cam)); });
+      Status st = detail::reconstructCameraStaged(cam, shots, in.leds, opt, maps_buf, [&](detail::MapsReady stage) {
+        addStageFiles(writer, stage, maps_buf, opt, compression);
+      });
+      if (!st) return std::move(st).error();  // the writer's destructor waits for its jobs
+      compute_ms = nowMs() - c1;
+      written = writer.finish();
+    }
+    if (!*written) return std::move(*written).error();
+    if (auto e = cancelled()) return std::move(*e);
+    const CameraMaps* maps = &maps_buf;
+    const double c2 = c1 + compute_ms;
     json info = maps->info;
     json inputs_json = json::array();
     for (const ShotFrame& s : shots)
@@ -534,14 +596,21 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
     header.update(info);
     info = std::move(header);
     info["timing"]["load_ms"] = c1 - c0;
-    const double w0 = nowMs();
-    auto files = writeCamera(tmp.value(), *maps, shots, cam, opt, info);
-    if (!files) return std::move(files).error();
-    staged.push_back({cam.id, tmp.value(), files.value()});
+    info["timing"]["write_after_compute_ms"] = nowMs() - c2;
+    json files = std::move(written->value());
+    files["recon"] = "recon.json";
+    info["outputs"] = files;
+    info["parameters"]["exr_compression"] = opt.exr_compression;
+    if (Status st = detail::writeSynced(tmp.value() / "recon.json", info.dump(2) + "\n"); !st)
+      return std::move(st).error();
+    if (Status st = syncDirectory(tmp.value()); !st) return std::move(st).error();
+    staged.push_back({cam.id, tmp.value(), files});
 
     const json m = maps->info["metrics"];
     outcome.metrics["cameras"][cam.id] = m;
-    outcome.metrics["cameras"][cam.id]["timing_ms"] = {{"load", c1 - c0}, {"compute", c2 - c1}, {"write", nowMs() - w0}};
+    // "write": what the files took after the compute (they are written
+    // during it too).
+    outcome.metrics["cameras"][cam.id]["timing_ms"] = {{"load", c1 - c0}, {"compute", c2 - c1}, {"write", nowMs() - c2}};
     if (m.value("retake_advised", false)) {
       outcome.metrics["retake_advised"] = true;
       for (const auto& r : m.at("reasons")) outcome.metrics["reasons"].push_back(cam.id + ": " + r.get<std::string>());
