@@ -5,6 +5,7 @@
 #include "map_io.h"
 
 #include <fcntl.h>
+#include <sys/mman.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -120,6 +121,17 @@ class SyncedStream : public Imf::OStream {
   off_t pos_ = 0, started_ = 0;
   std::optional<Error> error_;
 };
+
+// A 12 MP frame is 24 MB of fresh memory, 6000 page faults at 4 KiB on first
+// touch (the read); transparent huge pages ("madvise" mode, Debian's default)
+// make that 12. Advisory: a failure changes nothing but speed.
+void adviseHugePages(const cv::Mat& m) {
+  constexpr std::uintptr_t kHuge = 2u << 20;
+  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
+  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
+  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
+  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
+}
 
 Result<int> createFile(const fs::path& path) {
   const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
@@ -238,6 +250,7 @@ Result<cv::Mat> readPgm(const fs::path& path, const std::string& label, bool& ha
                " expected)");
   ::posix_fadvise(fd.get(), 0, 0, POSIX_FADV_SEQUENTIAL);
   cv::Mat m(static_cast<int>(h), static_cast<int>(w), CV_16UC1);
+  adviseHugePages(m);
   std::vector<std::uint8_t> narrow;
   char* dst = bps == 2 ? reinterpret_cast<char*>(m.data) : nullptr;
   if (bps == 1) {
