@@ -1,7 +1,10 @@
 // See gaussian.h.
 #include "gaussian.h"
 
+#include <sys/mman.h>
+
 #include <algorithm>
+#include <cstdint>
 #include <cmath>
 #include <thread>
 #include <vector>
@@ -12,6 +15,18 @@
 
 namespace polarig::reconstruction::detail {
 namespace {
+
+// Fresh buffers of tens of MB fault in 4 KiB pages on first touch; ask for
+// transparent huge pages ("madvise" mode, Debian's default). Advisory.
+void createHuge(cv::Mat& m, int rows, int cols, int type) {
+  if (m.rows == rows && m.cols == cols && m.type() == type) return;
+  m.create(rows, cols, type);
+  constexpr std::uintptr_t kHuge = 2u << 20;
+  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
+  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
+  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
+  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
+}
 
 template <typename F>
 void parallelRows(int height, int threads, F&& f) {
@@ -26,7 +41,7 @@ void parallelRows(int height, int threads, F&& f) {
 // neighbour rows from the parent image, so the result equals one whole-image
 // pass (OpenCV's filter is single-threaded here).
 void bandedGaussian(const cv::Mat& src, cv::Mat& dst, int radius, double sigma, int threads) {
-  dst.create(src.size(), src.type());
+  createHuge(dst, src.rows, src.cols, src.type());
   const cv::Size ksize(2 * radius + 1, 2 * radius + 1);
   parallelRows(src.rows, threads, [&](int y0, int y1) {
     if (y1 <= y0) return;
@@ -35,12 +50,38 @@ void bandedGaussian(const cv::Mat& src, cv::Mat& dst, int radius, double sigma, 
   });
 }
 
+// One row's interior outputs [i0, i1) of the horizontal binomial at even
+// columns, CH channels known at compile time (so the loop vectorises).
+template <int CH>
+void decimateRow(const float* __restrict t, float* __restrict o, int i0, int i1) {
+  constexpr float k0 = 1.0f / 16, k1 = 4.0f / 16, k2 = 6.0f / 16;
+  for (int i = i0; i < i1; ++i) {
+    const float* q = t + static_cast<std::ptrdiff_t>(2 * i - 2) * CH;
+    for (int c = 0; c < CH; ++c)
+      o[i * CH + c] = k0 * (q[c] + q[4 * CH + c]) + k1 * (q[CH + c] + q[3 * CH + c]) + k2 * q[2 * CH + c];
+  }
+}
+
+// One row's interior outputs: low-res columns [i0, i1) give full-res
+// columns 2i and 2i + 1 (i - 1 and i + 1 exist).
+template <int CH>
+void expandRow(const float* __restrict t, float* __restrict o, int i0, int i1) {
+  for (int i = i0; i < i1; ++i) {
+    const float* c = t + static_cast<std::ptrdiff_t>(i) * CH;
+    float* d = o + static_cast<std::ptrdiff_t>(2 * i) * CH;
+    for (int k = 0; k < CH; ++k) {
+      d[k] = 0.125f * (c[k - CH] + c[k + CH]) + 0.75f * c[k];
+      d[CH + k] = 0.5f * (c[k] + c[k + CH]);
+    }
+  }
+}
+
 // [1 4 6 4 1] / 16 in both directions, sampled at even rows and columns
 // (output (j, i) is centred on input (2j, 2i)), borders replicated.
 void binomialDecimate(const cv::Mat& src, cv::Mat& low, int threads) {
   const int ch = src.channels(), w = src.cols, h = src.rows;
   const int wl = (w + 1) / 2, hl = (h + 1) / 2;
-  low.create(hl, wl, src.type());
+  createHuge(low, hl, wl, src.type());
   constexpr float k0 = 1.0f / 16, k1 = 4.0f / 16, k2 = 6.0f / 16;
   parallelRows(hl, threads, [&](int j0, int j1) {
     std::vector<float> tmp(static_cast<std::size_t>(ch) * static_cast<std::size_t>(w));
@@ -53,9 +94,14 @@ void binomialDecimate(const cv::Mat& src, cv::Mat& low, int threads) {
                                 *__restrict p4 = r[4];
       for (int k = 0; k < n; ++k) t[k] = k0 * (p0[k] + p4[k]) + k1 * (p1[k] + p3[k]) + k2 * p2[k];
       float* __restrict o = low.ptr<float>(j);
+      // Interior columns (no clamping): i in [1, (w - 3) / 2].
+      const int i_end = std::max(1, (w - 3) / 2 + 1);
+      if (ch == 3) decimateRow<3>(t, o, 1, i_end);
+      else if (ch == 1) decimateRow<1>(t, o, 1, i_end);
       for (int i = 0; i < wl; ++i) {
         const int x = 2 * i;
         if (x >= 2 && x + 2 < w) {
+          if (ch == 1 || ch == 3) continue;  // done above
           const float* q = t + static_cast<std::ptrdiff_t>(x - 2) * ch;
           for (int c = 0; c < ch; ++c)
             o[i * ch + c] = k0 * (q[c] + q[4 * ch + c]) + k1 * (q[ch + c] + q[3 * ch + c]) + k2 * q[2 * ch + c];
@@ -96,7 +142,12 @@ void upsampleBinomial(const cv::Mat& low, cv::Mat& dst, cv::Size size, int threa
         for (int k = 0; k < n; ++k) t[k] = 0.5f * (a[k] + b[k]);
       }
       float* __restrict o = dst.ptr<float>(y);
+      // Interior: i - 1 and i + 1 exist and 2i + 1 < w.
+      const int i_end = std::max(1, std::min(wl - 1, (w - 2) / 2 + 1));
+      if (ch == 3) expandRow<3>(t, o, 1, i_end);
+      else if (ch == 1) expandRow<1>(t, o, 1, i_end);
       for (int i = 0; i < wl; ++i) {
+        if ((ch == 1 || ch == 3) && i >= 1 && i < i_end) continue;  // done above
         const int x = 2 * i;
         const float* p = t + static_cast<std::ptrdiff_t>(std::max(i - 1, 0)) * ch;
         const float* c = t + static_cast<std::ptrdiff_t>(i) * ch;
