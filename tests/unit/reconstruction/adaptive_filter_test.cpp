@@ -16,6 +16,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/sim/scene.h"
+#include "filter_scoring.h"
 #include "sphere.h"
 
 namespace polarig::recontest {
@@ -110,10 +111,7 @@ Rendered render(const Case& k, unsigned seed) {
   return r;
 }
 
-struct Errors {
-  double diffuse = 0, specular = 0;
-  double diffuse_r2 = 0, specular_r2 = 0;  // detail fidelity, see detailR2
-};
+using Errors = MapErrors;  // detail fidelity: see detailR2
 
 // Detail fidelity: R^2 of the map's high-pass band (wavelengths below about
 // 5 px: the map minus its Gaussian of sigma 1 px, whose response is 1/2 at
@@ -171,15 +169,11 @@ TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
   EXPECT_EQ(filters["diffuse"]["method"], "sure");
   EXPECT_EQ(filters["specular"]["method"], "sure");
   // The sweep with the truth, 0-4 px in 0.25 px steps, then to 6 px in 0.5.
-  double best_d = 1e9, best_s = 1e9, at_d = 0, at_s = 0, best_r2_s = 0;
-  for (double w = 0; w <= 6.0 + 1e-9; w += w < 4 ? 0.25 : 0.5) {
-    ReconOptions fixed;
-    fixed.diffuse_normal_sigma_px = w;
-    fixed.specular_normal_sigma_px = w;
-    const Errors e = errors(r, fixed, maps);
-    if (e.diffuse < best_d) best_d = e.diffuse, at_d = w;
-    if (e.specular < best_s) best_s = e.specular, at_s = w, best_r2_s = e.specular_r2;
-  }
+  std::vector<double> widths;
+  for (double w = 0; w <= 6.0 + 1e-9; w += w < 4 ? 0.25 : 0.5) widths.push_back(w);
+  const BestWidth best = bestFixedWidth(widths, [&](const ReconOptions& fixed) { return errors(r, fixed, maps); });
+  const double best_d = best.diffuse, best_s = best.specular, at_d = best.at_diffuse, at_s = best.at_specular,
+               best_r2_s = best.specular_r2;
   std::printf("%s-shot exposure %.2f relief %.1f deg: diffuse %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f, "
               "estimated rms %.2f), specular %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f); "
               "detail R2 specular %.2f (best width %.2f)\n",
@@ -203,25 +197,14 @@ TEST_P(SpecularExponent, WithinAFifthWhereTheSpecularSignalIsStrong) {
   CameraMaps maps;
   ASSERT_TRUE(reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps).ok());
   ASSERT_FALSE(maps.specular_exponent.empty());
-  std::vector<float> ks;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p)
-    if (r.truth_mask.at<std::uint8_t>(p)) ks.push_back(r.truth_ks.at<float>(p));
-  ASSERT_FALSE(ks.empty());
-  std::nth_element(ks.begin(), ks.begin() + static_cast<std::ptrdiff_t>(ks.size() / 2), ks.end());
-  const float median_ks = ks[ks.size() / 2];
-  double sum = 0;
-  std::size_t n = 0, strong = 0;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p) {
-    if (!r.truth_mask.at<std::uint8_t>(p) || !maps.mask.at<std::uint8_t>(p) || r.truth_ks.at<float>(p) < median_ks)
-      continue;
-    ++strong;
-    const float m = maps.specular_exponent.at<float>(p);
-    if (m <= 0) continue;
-    sum += std::abs(m - k.exponent) / k.exponent;
-    ++n;
-  }
-  ASSERT_GT(strong, 0u);
-  const double rel = n ? sum / static_cast<double>(n) : 1e9;
+  // The head was rendered with one exponent everywhere.
+  const cv::Mat truth_exponent(r.truth_ks.size(), CV_32FC1, cv::Scalar(k.exponent));
+  const ExponentError e =
+      exponentErrorWhereStrong(maps.specular_exponent, maps.mask, truth_exponent, r.truth_ks, r.truth_mask);
+  ASSERT_GT(e.strong, 0u);
+  const double rel = e.mean_relative;
+  const std::size_t n = e.estimated, strong = e.strong;
+  const float median_ks = e.median_ks;
   std::printf("%s-shot, exponent %.0f: mean relative error %.3f over %zu of %zu pixels with ks >= median %.3f; %s\n",
               k.protocol, k.exponent, rel, n, strong, median_ks,
               maps.info["methods"]["specular_exponent"].dump().c_str());

@@ -27,6 +27,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/sim/scene.h"
+#include "filter_scoring.h"
 #include "sphere.h"
 
 namespace polarig::recontest {
@@ -192,10 +193,7 @@ double detailR2(const cv::Mat& est, const cv::Mat& truth, const cv::Mat& mask_a,
   return tot > 0 ? 1 - res / tot : 0;
 }
 
-struct Errors {
-  double diffuse = 0, specular = 0;
-  double diffuse_r2 = 0, specular_r2 = 0;
-};
+using Errors = MapErrors;
 
 Errors errors(const Rendered& r, const ReconOptions& opt, CameraMaps& maps) {
   const auto st = reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps);
@@ -228,18 +226,16 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   EXPECT_EQ(filters["specular"]["method"], "sure");
   // The sweep with the truth: 0, 0.4-0.6 px in 0.1 px (0.25 px is no filter
   // at all: its neighbour taps are 3e-4), 0.75-3 px in 0.25, then 3.5, 4, 5, 6.
-  double best_d = 1e9, best_s = 1e9, at_d = 0, at_s = 0, best_r2_d = 0, best_r2_s = 0;
-  for (double w : {0.0, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5, 4.0, 5.0, 6.0}) {
-    ReconOptions fixed;
-    fixed.diffuse_normal_sigma_px = w;
-    fixed.specular_normal_sigma_px = w;
-    const Errors e = errors(r, fixed, maps);
-    if (std::getenv("POLARIG_FILTER_DUMP"))
-      std::printf("  fixed %.2f px: diffuse %.3f, specular %.3f deg (rms %.3f)\n", w, e.diffuse, e.specular,
-                  angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).rms_deg);
-    if (e.diffuse < best_d) best_d = e.diffuse, at_d = w, best_r2_d = e.diffuse_r2;
-    if (e.specular < best_s) best_s = e.specular, at_s = w, best_r2_s = e.specular_r2;
-  }
+  const BestWidth best = bestFixedWidth(
+      {0.0, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5, 4.0, 5.0, 6.0},
+      [&](const ReconOptions& fixed) { return errors(r, fixed, maps); },
+      [&](double w, const Errors& e) {
+        if (std::getenv("POLARIG_FILTER_DUMP"))
+          std::printf("  fixed %.2f px: diffuse %.3f, specular %.3f deg (rms %.3f)\n", w, e.diffuse, e.specular,
+                      angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).rms_deg);
+      });
+  const double best_d = best.diffuse, best_s = best.specular, at_d = best.at_diffuse, at_s = best.at_specular,
+               best_r2_d = best.diffuse_r2, best_r2_s = best.specular_r2;
   std::printf("| %s | %s | %.2f | %.1f | %.3f (%.2f px) / %.3f (%.2f) = %.3f | %.3f (%.2f px) / %.3f (%.2f) = %.3f | "
               "%.2f / %.2f | %.2f / %.2f |\n",
               k.sensor, k.protocol, k.exposure, k.relief, def.diffuse, chosen_d, best_d, at_d, def.diffuse / best_d,
@@ -272,28 +268,12 @@ TEST_P(SkinExponent, WithinAFifthWhereTheSpecularSignalIsStrong) {
   CameraMaps maps;
   ASSERT_TRUE(reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps).ok());
   ASSERT_FALSE(maps.specular_exponent.empty());
-  std::vector<float> ks;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p)
-    if (r.truth_mask.at<std::uint8_t>(p)) ks.push_back(r.truth_ks.at<float>(p));
-  ASSERT_FALSE(ks.empty());
-  std::nth_element(ks.begin(), ks.begin() + static_cast<std::ptrdiff_t>(ks.size() / 2), ks.end());
-  const float median_ks = ks[ks.size() / 2];
-  double sum = 0, lo = 1e9, hi = 0;
-  std::size_t n = 0, strong = 0;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p) {
-    if (!r.truth_mask.at<std::uint8_t>(p) || !maps.mask.at<std::uint8_t>(p) || r.truth_ks.at<float>(p) < median_ks)
-      continue;
-    ++strong;
-    const double truth = r.truth_exponent.at<float>(p);
-    lo = std::min(lo, truth);
-    hi = std::max(hi, truth);
-    const float m = maps.specular_exponent.at<float>(p);
-    if (m <= 0) continue;
-    sum += std::abs(m - truth) / truth;
-    ++n;
-  }
-  ASSERT_GT(strong, 0u);
-  const double rel = n ? sum / static_cast<double>(n) : 1e9;
+  const ExponentError e =
+      exponentErrorWhereStrong(maps.specular_exponent, maps.mask, r.truth_exponent, r.truth_ks, r.truth_mask);
+  ASSERT_GT(e.strong, 0u);
+  const double rel = e.mean_relative, lo = e.truth_min, hi = e.truth_max;
+  const std::size_t n = e.estimated, strong = e.strong;
+  const float median_ks = e.median_ks;
   std::printf("| %s | %s | %.2f | %.1f | exponent %.0f-%.0f | %.1f %% | %.0f %% of %zu px with ks >= %.3f |\n",
               k.sensor, k.protocol, k.exposure, k.relief, lo, hi, 100 * rel,
               100.0 * static_cast<double>(n) / static_cast<double>(strong), strong, median_ks);
