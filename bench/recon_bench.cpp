@@ -4,12 +4,17 @@
 // not reachable from the library). Reports the per-pixel work
 // (reconstructCamera) in ms, the ratio to a memory-bandwidth bound measured
 // in the same run (bytes the per-pixel work reads and writes / memcpy
-// bandwidth), and reconstructTake from frames on disk to every output file
-// flushed to disk, beside the OpenCV path it replaced (cv::imread, EXR zip
-// through cv::imencode, one atomic rename and directory sync per file),
-// alternated run by run, medians.
+// bandwidth), the wide normal filter's half-resolution Gaussian against the
+// direct one (one map, alternated), and reconstructTake from frames on disk
+// to every output file flushed to disk, with the files written during the
+// compute (the default) and after it, alternated run by run, medians, with
+// the process's CPU time beside the wall time (the machine is shared: the
+// 1-minute load average is printed beside every figure). --baseline adds the
+// OpenCV path of before 2026-12-17 (cv::imread, EXR zip through
+// cv::imencode, one atomic rename and directory sync per file).
 //
-//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H] [--exr C]
+//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H] [--exr C] [--baseline]
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <fcntl.h>
@@ -151,7 +156,14 @@ double memcpyGBps(std::size_t bytes, int runs) {
 
 struct IoTimes {
   double total = 0, load = 0, compute = 0, write = 0;
+  double cpu = 0;  // CPU time of the process over the call (all threads), ms
 };
+
+double cpuMs() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return (u.ru_utime.tv_sec + u.ru_stime.tv_sec) * 1e3 + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e3;
+}
 
 // The path reconstructTake took before 2026-12-17 (main at 966642e), kept here
 // as the baseline measured in the same run: frames decoded by cv::imread on
@@ -356,17 +368,20 @@ int main(int argc, char** argv) {
   }
   std::ofstream(fs::path(dir) / "take.json") << m.dump();
   ::sync();
-  std::vector<IoTimes> now_t, before_t, cold_t;
+  std::vector<IoTimes> now_t, before_t, cold_t, serial_t;
   nlohmann::json chosen;
-  auto takeOnce = [&](std::vector<IoTimes>& into) -> bool {
-    auto r = reconstructTake(dir, opt);
+  auto takeOnce = [&](std::vector<IoTimes>& into, bool overlap = true) -> bool {
+    ReconOptions o = opt;
+    o.overlap_writes = overlap;
+    const double cpu0 = cpuMs();
+    auto r = reconstructTake(dir, o);
     if (!r) {
       std::fprintf(stderr, "reconstructTake: %s\n", r.error().message.c_str());
       return false;
     }
     const auto& t = r.value().metrics["cameras"]["cam0"]["timing_ms"];
     into.push_back({r.value().seconds * 1000, t["load"].get<double>(), t["compute"].get<double>(),
-                    t["write"].get<double>()});
+                    t["write"].get<double>(), cpuMs() - cpu0});
     std::ifstream rj(fs::path(dir) / "recon/cam0/recon.json");
     chosen = nlohmann::json::parse(rj, nullptr, false);
     return true;
@@ -381,6 +396,7 @@ int main(int argc, char** argv) {
       before_t.push_back(*b);
     }
     if (!takeOnce(now_t)) return 1;
+    if (!takeOnce(serial_t, false)) return 1;
   }
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
     dropFromCache(dir);
@@ -389,19 +405,23 @@ int main(int argc, char** argv) {
   std::uintmax_t out_bytes = 0;
   for (const auto& e : fs::directory_iterator(fs::path(dir) / "recon/cam0")) out_bytes += e.file_size();
   auto row = [](const char* name, const std::vector<IoTimes>& v) {
-    std::vector<double> tot, load, comp, wr;
+    std::vector<double> tot, load, comp, wr, cpu;
     for (const IoTimes& t : v) {
       tot.push_back(t.total);
       load.push_back(t.load);
       comp.push_back(t.compute);
       wr.push_back(t.write);
+      cpu.push_back(t.cpu);
     }
-    std::printf("%-44s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync %5.0f)   [%s]\n", name,
-                bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr), loadNow().c_str());
+    std::printf("%-52s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync after it %5.0f; CPU %5.0f ms)   [%s]\n",
+                name, bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr),
+                bench::median(cpu), loadNow().c_str());
     return bench::median(tot);
   };
   const double before_ms = baseline ? row("before: OpenCV path, EXR zip", before_t) : 0;
   const double now_ms = row(("reconstructTake, EXR " + exr + ", frames cached").c_str(), now_t);
+  const double serial_ms = row("  the same, files written after the compute", serial_t);
+  std::printf("writing during the compute: end to end ratio after-compute / during %.2f\n", serial_ms / now_ms);
   const double cold_ms = row(("reconstructTake, EXR " + exr + ", frames from disk").c_str(), cold_t);
   if (baseline) std::printf("end to end ratio before / now: %.2f\n", before_ms / now_ms);
   std::printf("outputs %.1f MB; filters chosen %.2f / %.2f px\n", out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),

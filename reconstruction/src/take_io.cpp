@@ -569,11 +569,17 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
       if (opt.previews)
         writer.add("contact_sheet", "contact_sheet.png",
                    [&shots, &cam](const fs::path& p) { return writePng(p, contactSheet(shots, cam)); });
-      Status st = detail::reconstructCameraStaged(cam, shots, in.leds, opt, maps_buf, [&](detail::MapsReady stage) {
-        addStageFiles(writer, stage, maps_buf, opt, compression);
-      });
+      using detail::MapsReady;
+      auto addFiles = [&](MapsReady stage) { addStageFiles(writer, stage, maps_buf, opt, compression); };
+      Status st = detail::reconstructCameraStaged(cam, shots, in.leds, opt, maps_buf,
+                                                  opt.overlap_writes ? std::function<void(MapsReady)>(addFiles)
+                                                                     : std::function<void(MapsReady)>());
       if (!st) return std::move(st).error();  // the writer's destructor waits for its jobs
       compute_ms = nowMs() - c1;
+      if (!opt.overlap_writes)
+        for (MapsReady stage : {MapsReady::Albedos, MapsReady::SpecularExponent, MapsReady::DiffuseNormals,
+                                MapsReady::SpecularNormals})
+          addFiles(stage);
       written = writer.finish();
     }
     if (!*written) return std::move(*written).error();

@@ -51,6 +51,10 @@ struct ReconOptions {
   // on float32 normals, several times faster), "none", "zips", "zip", "piz".
   // docs/session-format.md "Reconstruction outputs".
   std::string exr_compression = "rle";
+  // reconstructTake writes each map while the rest of the camera is computed
+  // (the albedos while the normals are filtered, ...); false: every file
+  // after the compute, as before 2026-12-17 (kept to measure the difference).
+  bool overlap_writes = true;
   // Set by another thread to stop reconstructTake at its next step (between
   // cameras and around each camera's compute and write): it then returns
   // NotAllowed "cancelled" and leaves recon/ as it was.
