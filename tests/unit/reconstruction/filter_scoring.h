@@ -50,6 +50,46 @@ inline BestWidth bestFixedWidth(const std::vector<double>& widths,
   return best;
 }
 
+// What a width per region could gain at best: the angular error summed per
+// square tile for every width of a sweep (add() once per width, same masks),
+// then each tile takes its own best width, chosen with the truth. An oracle,
+// so a lower bound on the error of any per-region rule at these widths.
+class RegionOracle {
+ public:
+  explicit RegionOracle(int tile_px) : tile_(tile_px) {}
+  void add(const cv::Mat& est, const cv::Mat& truth, const cv::Mat& mask_a, const cv::Mat& mask_b) {
+    const int tx = (est.cols + tile_ - 1) / tile_, ty = (est.rows + tile_ - 1) / tile_;
+    std::vector<double> sums(static_cast<std::size_t>(tx * ty), 0.0), n(sums.size(), 0.0);
+    for (int y = 0; y < est.rows; ++y)
+      for (int x = 0; x < est.cols; ++x) {
+        if (!mask_a.at<std::uint8_t>(y, x) || !mask_b.at<std::uint8_t>(y, x)) continue;
+        const cv::Vec3f a = est.at<cv::Vec3f>(y, x), b = truth.at<cv::Vec3f>(y, x);
+        const double na = cv::norm(a), nb = cv::norm(b);
+        if (na <= 0 || nb <= 0) continue;
+        const double c = std::clamp(static_cast<double>(a.dot(b)) / (na * nb), -1.0, 1.0);
+        const std::size_t t = static_cast<std::size_t>((y / tile_) * tx + x / tile_);
+        sums[t] += std::acos(c) * 180 / M_PI;
+        n[t] += 1;
+      }
+    if (best_.empty()) {
+      best_ = sums;
+      n_ = n;
+    } else {
+      for (std::size_t t = 0; t < sums.size(); ++t) best_[t] = std::min(best_[t], sums[t]);
+    }
+  }
+  // Mean angular error with every tile at its best width.
+  double mean() const {
+    double s = 0, n = 0;
+    for (std::size_t t = 0; t < best_.size(); ++t) s += best_[t], n += n_[t];
+    return n > 0 ? s / n : 0;
+  }
+
+ private:
+  int tile_;
+  std::vector<double> best_, n_;
+};
+
 struct ExponentError {
   double mean_relative = 1e9;  // over the estimated pixels among the strong ones
   std::size_t estimated = 0;   // strong pixels with an estimate (> 0)

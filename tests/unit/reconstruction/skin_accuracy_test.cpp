@@ -226,10 +226,14 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   EXPECT_EQ(filters["specular"]["method"], "sure");
   // The sweep with the truth: 0, 0.4-0.6 px in 0.1 px (0.25 px is no filter
   // at all: its neighbour taps are 3e-4), 0.75-3 px in 0.25, then 3.5, 4, 5, 6.
+  // Per region: every 32 px tile (11 mm) at its own best width of the sweep.
+  RegionOracle region_d(32), region_s(32);
   const BestWidth best = bestFixedWidth(
       {0.0, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5, 4.0, 5.0, 6.0},
       [&](const ReconOptions& fixed) { return errors(r, fixed, maps); },
       [&](double w, const Errors& e) {
+        region_d.add(maps.normal_diffuse, r.truth_diffuse, maps.mask, r.truth_mask);
+        region_s.add(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask);
         if (std::getenv("POLARIG_FILTER_DUMP"))
           std::printf("  fixed %.2f px: diffuse %.3f, specular %.3f deg (rms %.3f)\n", w, e.diffuse, e.specular,
                       angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).rms_deg);
@@ -241,6 +245,10 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
               k.sensor, k.protocol, k.exposure, k.relief, def.diffuse, chosen_d, best_d, at_d, def.diffuse / best_d,
               def.specular, chosen_s, best_s, at_s, def.specular / best_s, def.diffuse_r2, best_r2_d, def.specular_r2,
               best_r2_s);
+  std::printf("  %s per region (32 px tiles, each at its best width, chosen with the truth): diffuse %.3f deg "
+              "(%.1f %% below the best single width), specular %.3f deg (%.1f %% below)\n",
+              caseName(k).c_str(), region_d.mean(), 100 * (1 - region_d.mean() / best_d), region_s.mean(),
+              100 * (1 - region_s.mean() / best_s));
   if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", filters.dump().c_str());
   EXPECT_LE(def.diffuse, 1.1 * best_d) << "diffuse: chosen " << chosen_d << " px, best " << at_d << " px";
   EXPECT_LE(def.specular, 1.1 * best_s) << "specular: chosen " << chosen_s << " px, best " << at_s << " px";
