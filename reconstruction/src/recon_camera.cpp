@@ -481,26 +481,35 @@ json motionScores(const Plan& plan, const std::vector<ShotFrame>& shots, const c
     parallelRows(bh, threads, [&](int t, int by0, int by1) {
       auto& r = res[static_cast<std::size_t>(t)];
       auto& f = full[static_cast<std::size_t>(t)];
-      // Integer row passes into per-block accumulators (no branch per pixel).
-      std::vector<std::int32_t> acc_r(static_cast<std::size_t>(bw)), acc_f(static_cast<std::size_t>(bw)),
-          acc_m(static_cast<std::size_t>(bw));
+      // Integer passes over whole rows into per-column sums of the block's
+      // rows (they vectorise), then the columns summed per block: the same
+      // integer sums as per-pixel accumulation into blocks, several times faster.
       const int xw = bw * kMotionBlock;
+      std::vector<std::int32_t> col_r(static_cast<std::size_t>(xw)), col_f(static_cast<std::size_t>(xw)),
+          col_m(static_cast<std::size_t>(xw)), acc_r(static_cast<std::size_t>(bw)), acc_f(static_cast<std::size_t>(bw)),
+          acc_m(static_cast<std::size_t>(bw));
       for (int by = by0; by < by1; ++by) {
-        std::fill(acc_r.begin(), acc_r.end(), 0);
-        std::fill(acc_f.begin(), acc_f.end(), 0);
-        std::fill(acc_m.begin(), acc_m.end(), 0);
+        std::fill(col_r.begin(), col_r.end(), 0);
+        std::fill(col_f.begin(), col_f.end(), 0);
+        std::fill(col_m.begin(), col_m.end(), 0);
         for (int yy = by * kMotionBlock; yy < (by + 1) * kMotionBlock; ++yy) {
-          const std::uint8_t* mr = mask.ptr<std::uint8_t>(yy);
-          const std::uint16_t *pr = P.ptr<std::uint16_t>(yy), *nr = M.ptr<std::uint16_t>(yy),
-                              *fr = F.ptr<std::uint16_t>(yy);
-          const std::uint16_t* dr = dark ? dark->ptr<std::uint16_t>(yy) : nullptr;
+          const std::uint8_t* __restrict mr = mask.ptr<std::uint8_t>(yy);
+          const std::uint16_t *__restrict pr = P.ptr<std::uint16_t>(yy), *__restrict nr = M.ptr<std::uint16_t>(yy),
+                                         *__restrict fr = F.ptr<std::uint16_t>(yy);
+          const std::uint16_t* __restrict dr = dark ? dark->ptr<std::uint16_t>(yy) : nullptr;
+          std::int32_t *__restrict cr = col_r.data(), *__restrict cf = col_f.data(), *__restrict cm = col_m.data();
           for (int x = 0; x < xw; ++x) {
-            const int d = dr ? dr[x] : off;
-            const std::size_t b = static_cast<std::size_t>(x / kMotionBlock);
-            acc_r[b] += pr[x] + nr[x] - fr[x] - d;
-            acc_f[b] += fr[x] - d;
-            acc_m[b] += mr[x] != 0;
+            const std::int32_t d = dr ? dr[x] : off;  // loop-invariant test: unswitched at -O3
+            cr[x] += pr[x] + nr[x] - fr[x] - d;
+            cf[x] += fr[x] - d;
+            cm[x] += mr[x] != 0;
           }
+        }
+        for (int bx = 0; bx < bw; ++bx) {
+          const std::size_t x = static_cast<std::size_t>(bx) * kMotionBlock;
+          acc_r[static_cast<std::size_t>(bx)] = col_r[x] + col_r[x + 1] + col_r[x + 2] + col_r[x + 3];
+          acc_f[static_cast<std::size_t>(bx)] = col_f[x] + col_f[x + 1] + col_f[x + 2] + col_f[x + 3];
+          acc_m[static_cast<std::size_t>(bx)] = col_m[x] + col_m[x + 1] + col_m[x + 2] + col_m[x + 3];
         }
         for (int bx = 0; bx < bw; ++bx) {
           if (acc_m[static_cast<std::size_t>(bx)] != kMotionBlock * kMotionBlock) continue;
