@@ -122,11 +122,11 @@ void binomialDecimate(const cv::Mat& src, cv::Mat& low, int threads) {
 // positions take (l[i-1] + 6 l[i] + l[i+1]) / 8, odd ones (l[i] + l[i+1]) / 2.
 // It adds a variance of 1 px^2 at every position (linear interpolation adds
 // 0 or 1 by parity) and passes the grid's images at 0.5 - f cycles/px by
-// sin^4(pi f), against sin^2 for linear interpolation: at 2.5 px linear
-// interpolation put the impulse response 10 % of its peak off, this 1 %.
+// sin^4(pi f), against sin^2 for linear interpolation: at 3 px linear
+// interpolation put the impulse response 6.4 % of its peak off, this 1.3 %.
 void upsampleBinomial(const cv::Mat& low, cv::Mat& dst, cv::Size size, int threads) {
   const int ch = low.channels(), wl = low.cols, hl = low.rows, w = size.width;
-  dst.create(size, low.type());
+  createHuge(dst, size.height, size.width, low.type());
   parallelRows(size.height, threads, [&](int y0, int y1) {
     std::vector<float> tmp(static_cast<std::size_t>(ch) * static_cast<std::size_t>(wl));
     float* __restrict t = tmp.data();
