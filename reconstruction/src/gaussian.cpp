@@ -65,7 +65,7 @@ void decimateRow(const float* __restrict t, float* __restrict o, int i0, int i1)
 // One row's interior outputs: low-res columns [i0, i1) give full-res
 // columns 2i and 2i + 1 (i - 1 and i + 1 exist).
 template <int CH>
-void expandRow(const float* __restrict t, float* __restrict o, int i0, int i1) {
+void expandInterior(const float* __restrict t, float* __restrict o, int i0, int i1) {
   for (int i = i0; i < i1; ++i) {
     const float* c = t + static_cast<std::ptrdiff_t>(i) * CH;
     float* d = o + static_cast<std::ptrdiff_t>(2 * i) * CH;
@@ -124,52 +124,62 @@ void binomialDecimate(const cv::Mat& src, cv::Mat& low, int threads) {
 // 0 or 1 by parity) and passes the grid's images at 0.5 - f cycles/px by
 // sin^4(pi f), against sin^2 for linear interpolation: at 3 px linear
 // interpolation put the impulse response 6.4 % of its peak off, this 1.3 %.
-void upsampleBinomial(const cv::Mat& low, cv::Mat& dst, cv::Size size, int threads) {
-  const int ch = low.channels(), wl = low.cols, hl = low.rows, w = size.width;
-  createHuge(dst, size.height, size.width, low.type());
-  parallelRows(size.height, threads, [&](int y0, int y1) {
-    std::vector<float> tmp(static_cast<std::size_t>(ch) * static_cast<std::size_t>(wl));
-    float* __restrict t = tmp.data();
-    const int n = ch * wl;
-    for (int y = y0; y < y1; ++y) {
-      const int j = y / 2;
-      const float* __restrict a = low.ptr<float>(j);
-      const float* __restrict b = low.ptr<float>(std::min(j + 1, hl - 1));
-      if (y % 2 == 0) {
-        const float* __restrict p = low.ptr<float>(std::max(j - 1, 0));
-        for (int k = 0; k < n; ++k) t[k] = 0.125f * (p[k] + b[k]) + 0.75f * a[k];
-      } else {
-        for (int k = 0; k < n; ++k) t[k] = 0.5f * (a[k] + b[k]);
-      }
-      float* __restrict o = dst.ptr<float>(y);
-      // Interior: i - 1 and i + 1 exist and 2i + 1 < w.
-      const int i_end = std::max(1, std::min(wl - 1, (w - 2) / 2 + 1));
-      if (ch == 3) expandRow<3>(t, o, 1, i_end);
-      else if (ch == 1) expandRow<1>(t, o, 1, i_end);
-      for (int i = 0; i < wl; ++i) {
-        if ((ch == 1 || ch == 3) && i >= 1 && i < i_end) continue;  // done above
-        const int x = 2 * i;
-        const float* p = t + static_cast<std::ptrdiff_t>(std::max(i - 1, 0)) * ch;
-        const float* c = t + static_cast<std::ptrdiff_t>(i) * ch;
-        const float* q = t + static_cast<std::ptrdiff_t>(std::min(i + 1, wl - 1)) * ch;
-        for (int k = 0; k < ch; ++k) o[x * ch + k] = 0.125f * (p[k] + q[k]) + 0.75f * c[k];
-        if (x + 1 < w)
-          for (int k = 0; k < ch; ++k) o[(x + 1) * ch + k] = 0.5f * (c[k] + q[k]);
-      }
-    }
+void upsampleBinomial(const HalfResGrid& grid, cv::Mat& dst, int threads) {
+  createHuge(dst, grid.size.height, grid.size.width, grid.filtered.type());
+  parallelRows(grid.size.height, threads, [&](int y0, int y1) {
+    std::vector<float> tmp;
+    for (int y = y0; y < y1; ++y) expandRow(grid, y, dst.ptr<float>(y), tmp);
   });
 }
 
 }  // namespace
 
-void gaussianFilterHalfRes(const cv::Mat& src, cv::Mat& dst, double sigma_px, int threads) {
-  CV_Assert(src.depth() == CV_32F && src.data != dst.data && sigma_px * sigma_px > 2);
-  cv::Mat low, low_filtered;
-  binomialDecimate(src, low, threads);
+void halfResGrid(const cv::Mat& src, double sigma_px, int threads, HalfResGrid& grid) {
+  CV_Assert(src.depth() == CV_32F && sigma_px * sigma_px > 2);
+  grid.size = src.size();
+  binomialDecimate(src, grid.low, threads);
   // Variance: decimation 1 + expansion 1 + (2 sigma_l)^2.
   const double sigma_l = std::sqrt(sigma_px * sigma_px - 2) / 2;
-  bandedGaussian(low, low_filtered, static_cast<int>(std::ceil(3 * sigma_l)), sigma_l, threads);
-  upsampleBinomial(low_filtered, dst, src.size(), threads);
+  bandedGaussian(grid.low, grid.filtered, static_cast<int>(std::ceil(3 * sigma_l)), sigma_l, threads);
+}
+
+void expandRow(const HalfResGrid& grid, int y, float* row, std::vector<float>& tmp) {
+  const cv::Mat& low = grid.filtered;
+  const int ch = low.channels(), wl = low.cols, hl = low.rows, w = grid.size.width;
+  tmp.resize(static_cast<std::size_t>(ch) * static_cast<std::size_t>(wl));
+  float* __restrict t = tmp.data();
+  const int n = ch * wl;
+  const int j = y / 2;
+  const float* __restrict a = low.ptr<float>(j);
+  const float* __restrict b = low.ptr<float>(std::min(j + 1, hl - 1));
+  if (y % 2 == 0) {
+    const float* __restrict p = low.ptr<float>(std::max(j - 1, 0));
+    for (int k = 0; k < n; ++k) t[k] = 0.125f * (p[k] + b[k]) + 0.75f * a[k];
+  } else {
+    for (int k = 0; k < n; ++k) t[k] = 0.5f * (a[k] + b[k]);
+  }
+  float* __restrict o = row;
+  // Interior: i - 1 and i + 1 exist and 2i + 1 < w.
+  const int i_end = std::max(1, std::min(wl - 1, (w - 2) / 2 + 1));
+  if (ch == 3) expandInterior<3>(t, o, 1, i_end);
+  else if (ch == 1) expandInterior<1>(t, o, 1, i_end);
+  for (int i = 0; i < wl; ++i) {
+    if ((ch == 1 || ch == 3) && i >= 1 && i < i_end) continue;  // done above
+    const int x = 2 * i;
+    const float* p = t + static_cast<std::ptrdiff_t>(std::max(i - 1, 0)) * ch;
+    const float* c = t + static_cast<std::ptrdiff_t>(i) * ch;
+    const float* q = t + static_cast<std::ptrdiff_t>(std::min(i + 1, wl - 1)) * ch;
+    for (int k = 0; k < ch; ++k) o[x * ch + k] = 0.125f * (p[k] + q[k]) + 0.75f * c[k];
+    if (x + 1 < w)
+      for (int k = 0; k < ch; ++k) o[(x + 1) * ch + k] = 0.5f * (c[k] + q[k]);
+  }
+}
+
+void gaussianFilterHalfRes(const cv::Mat& src, cv::Mat& dst, double sigma_px, int threads) {
+  CV_Assert(src.data != dst.data);
+  HalfResGrid grid;
+  halfResGrid(src, sigma_px, threads, grid);
+  upsampleBinomial(grid, dst, threads);
 }
 
 void gaussianFilter(const cv::Mat& src, cv::Mat& dst, double sigma_px, int threads) {

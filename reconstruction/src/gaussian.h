@@ -16,6 +16,8 @@
 // Speed: recon_bench (docs/benchmarks.md "Reconstruction").
 #pragma once
 
+#include <vector>
+
 #include <opencv2/core.hpp>
 
 namespace polarig::reconstruction::detail {
@@ -27,6 +29,17 @@ constexpr double kWideSigmaPx = 3.0;
 // BORDER_REPLICATE), on `threads` threads. Narrow: cut at ceil(2.5 sigma)
 // (kernelRadius, as the width choice evaluates it). dst must not alias src.
 void gaussianFilter(const cv::Mat& src, cv::Mat& dst, double sigma_px, int threads);
+
+// The half-resolution path in two steps, so that a caller can expand the
+// rows as it consumes them (finishNormals does: no full-size intermediate).
+struct HalfResGrid {
+  cv::Mat low, filtered;  // decimated; then filtered at half resolution
+  cv::Size size;          // the full-resolution size
+};
+void halfResGrid(const cv::Mat& src, double sigma_px, int threads, HalfResGrid& grid);
+// Row y of the filtered full-resolution image into `row` (size.width x
+// channels floats); `tmp` is scratch.
+void expandRow(const HalfResGrid& grid, int y, float* row, std::vector<float>& tmp);
 
 // The half-resolution path alone, for any sigma_px > sqrt(2) (tests).
 void gaussianFilterHalfRes(const cv::Mat& src, cv::Mat& dst, double sigma_px, int threads);

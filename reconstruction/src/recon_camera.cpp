@@ -360,7 +360,13 @@ void parallelRows(int height, int threads, F&& f) {
 void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, double sigma_px, bool half_vector,
                    const Params& p, int threads) {
   const cv::Mat* source = &vectors;
-  if (sigma_px > 0) {
+  // Wide: the half-resolution grid, expanded row by row below (no full-size
+  // intermediate to write and read back).
+  const bool wide = sigma_px >= detail::kWideSigmaPx;
+  detail::HalfResGrid grid;
+  if (wide) {
+    detail::halfResGrid(vectors, sigma_px, threads, grid);
+  } else if (sigma_px > 0) {
     detail::gaussianFilter(vectors, scratch, sigma_px, threads);
     source = &scratch;
   }
@@ -370,9 +376,11 @@ void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, doub
     float* qy = qx + kChunk;
     float* qz = qy + kChunk;
     float* ok = qz + kChunk;
+    std::vector<float> expanded(wide ? 3 * static_cast<std::size_t>(vectors.cols) : 0), expand_tmp;
     for (int y = y0; y < y1; ++y) {
       const RowRays r = rowRays(p, y);
-      const float* in_row = source->ptr<float>(y);
+      if (wide) detail::expandRow(grid, y, expanded.data(), expand_tmp);
+      const float* in_row = wide ? expanded.data() : source->ptr<float>(y);
       float* row = vectors.ptr<float>(y);
       const std::uint8_t* m = mask.ptr<std::uint8_t>(y);
       for (int x0 = 0; x0 < vectors.cols; x0 += kChunk) {
