@@ -574,8 +574,9 @@ Result<ReconOutcome> reconstructTake(const fs::path& take_dir_in, const ReconOpt
       Status st = detail::reconstructCameraStaged(cam, shots, in.leds, opt, maps_buf,
                                                   opt.overlap_writes ? std::function<void(MapsReady)>(addFiles)
                                                                      : std::function<void(MapsReady)>());
-      if (!st) return std::move(st).error();  // the writer's destructor waits for its jobs
+      if (!st) return std::move(st).error();  // the writer's destructor drops the jobs not started
       compute_ms = nowMs() - c1;
+      if (auto e = cancelled()) return std::move(*e);  // likewise: a cancel waits only for the files being written
       if (!opt.overlap_writes)
         for (MapsReady stage : {MapsReady::Albedos, MapsReady::SpecularExponent, MapsReady::DiffuseNormals,
                                 MapsReady::SpecularNormals})
