@@ -388,11 +388,13 @@ int main(int argc, char** argv) {
   };
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
     if (baseline) {
+      const double cpu0 = cpuMs();
       auto b = openCvPath(dir, cam, shots, opt);
       if (!b) {
         std::fprintf(stderr, "OpenCV path failed\n");
         return 1;
       }
+      b->cpu = cpuMs() - cpu0;
       before_t.push_back(*b);
     }
     if (!takeOnce(now_t)) return 1;
