@@ -6,6 +6,8 @@
 #include <sys/wait.h>
 
 #include <fstream>
+#include <iterator>
+#include <map>
 
 #include "sphere.h"
 
@@ -102,6 +104,33 @@ TEST_F(TakeDir, WritesEveryOutput) {
     EXPECT_EQ(e.path().filename().string().find('.'), std::string::npos) << e.path();
   }
   EXPECT_EQ(entries, 2);
+}
+
+// Writing the maps while the camera is still computed (the default) gives
+// the same files, byte for byte, as writing them after it; only recon.json's
+// timing differs.
+TEST_F(TakeDir, FilesWrittenDuringTheComputeAreTheSameAsAfterIt) {
+  auto readAll = [](const fs::path& p) {
+    std::ifstream in(p, std::ios::binary);
+    return std::string(std::istreambuf_iterator<char>(in), {});
+  };
+  std::map<std::string, std::string> during, after;
+  for (bool overlap : {true, false}) {
+    ReconOptions opt;
+    opt.overlap_writes = overlap;
+    auto r = reconstructTake(take_, opt);
+    ASSERT_TRUE(r.ok()) << r.error().message;
+    auto& into = overlap ? during : after;
+    for (const auto& cam : {"cam0", "cam1"})
+      for (const auto& e : fs::directory_iterator(take_ / "recon" / cam))
+        if (e.path().filename() != "recon.json") into[std::string(cam) + "/" + e.path().filename().string()] = readAll(e.path());
+  }
+  EXPECT_EQ(during.size(), after.size());
+  EXPECT_GE(during.size(), 20u);  // 2 cameras x (5 EXR + mask + 5 previews + contact sheet)
+  for (const auto& [name, bytes] : during) {
+    ASSERT_TRUE(after.count(name)) << name;
+    EXPECT_TRUE(bytes == after.at(name)) << name << " differs";
+  }
 }
 
 TEST_F(TakeDir, OneCamera) {
