@@ -1,8 +1,6 @@
 // See gaussian.h.
 #include "gaussian.h"
 
-#include <sys/mman.h>
-
 #include <algorithm>
 #include <cstdint>
 #include <cmath>
@@ -12,21 +10,10 @@
 #include <opencv2/imgproc.hpp>
 
 #include "adaptive_filter.h"
+#include "map_io.h"
 
 namespace polarig::reconstruction::detail {
 namespace {
-
-// Fresh buffers of tens of MB fault in 4 KiB pages on first touch; ask for
-// transparent huge pages ("madvise" mode, Debian's default). Advisory.
-void createHuge(cv::Mat& m, int rows, int cols, int type) {
-  if (m.rows == rows && m.cols == cols && m.type() == type) return;
-  m.create(rows, cols, type);
-  constexpr std::uintptr_t kHuge = 2u << 20;
-  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
-  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
-  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
-  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
-}
 
 template <typename F>
 void parallelRows(int height, int threads, F&& f) {

@@ -122,17 +122,6 @@ class SyncedStream : public Imf::OStream {
   std::optional<Error> error_;
 };
 
-// A 12 MP frame is 24 MB of fresh memory, 6000 page faults at 4 KiB on first
-// touch (the read); transparent huge pages ("madvise" mode, Debian's default)
-// make that 12. Advisory: a failure changes nothing but speed.
-void adviseHugePages(const cv::Mat& m) {
-  constexpr std::uintptr_t kHuge = 2u << 20;
-  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
-  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
-  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
-  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
-}
-
 Result<int> createFile(const fs::path& path) {
   const int fd = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   if (fd < 0) return ioError(path, "create", errno);
@@ -140,6 +129,21 @@ Result<int> createFile(const fs::path& path) {
 }
 
 }  // namespace
+
+void adviseHugePages(const cv::Mat& m) {
+  if (m.empty()) return;
+  constexpr std::uintptr_t kHuge = 2u << 20;
+  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
+  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
+  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
+  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
+}
+
+void createHuge(cv::Mat& m, int rows, int cols, int type) {
+  if (m.rows == rows && m.cols == cols && m.type() == type) return;
+  m.create(rows, cols, type);
+  adviseHugePages(m);
+}
 
 Result<int> exrCompressionId(const std::string& name) {
   static const std::pair<const char*, Imf::Compression> kTable[] = {{"none", Imf::NO_COMPRESSION},
@@ -249,8 +253,8 @@ Result<cv::Mat> readPgm(const fs::path& path, const std::string& label, bool& ha
     return bad("truncated PGM (" + std::to_string(st.st_size) + " bytes, " + std::to_string(i + samples * bps) +
                " expected)");
   ::posix_fadvise(fd.get(), 0, 0, POSIX_FADV_SEQUENTIAL);
-  cv::Mat m(static_cast<int>(h), static_cast<int>(w), CV_16UC1);
-  adviseHugePages(m);
+  cv::Mat m;  // 24 MB at 12 MP: 12 faults in huge pages instead of 6000
+  createHuge(m, static_cast<int>(h), static_cast<int>(w), CV_16UC1);
   std::vector<std::uint8_t> narrow;
   char* dst = bps == 2 ? reinterpret_cast<char*>(m.data) : nullptr;
   if (bps == 1) {

@@ -17,6 +17,14 @@
 
 namespace polarig::reconstruction::detail {
 
+// Fresh buffers of tens of MB fault in 4 KiB pages on first touch (on the
+// benchmark VM more than the arithmetic); this asks for transparent huge
+// pages on `m`'s untouched memory ("madvise" mode, Debian's default).
+// Advisory: a failure changes nothing but speed.
+void adviseHugePages(const cv::Mat& m);
+// m.create(rows, cols, type), advised as above when it allocates.
+void createHuge(cv::Mat& m, int rows, int cols, int type);
+
 // OpenEXR compressions the maps may use: lossless ones only (the contract's
 // float32 maps keep every bit). Unknown names: InvalidParams naming them.
 Result<int> exrCompressionId(const std::string& name);

@@ -2,8 +2,6 @@
 // row in chunks of kChunk pixels through plain float scratch arrays so every
 // loop is a straight pass g++ vectorises (this file is built with -O3
 // -fno-math-errno, see CMakeLists.txt). No allocation per pixel, no virtual calls.
-#include <sys/mman.h>
-
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -17,6 +15,7 @@
 
 #include "adaptive_filter.h"
 #include "gaussian.h"
+#include "map_io.h"
 #include "staged.h"
 #include "specular_exponent.h"
 #include "plan.h"
@@ -323,19 +322,6 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
     }
   }
   return counts;
-}
-
-// Fresh output memory costs a page fault per 4 KiB on first touch (on the
-// benchmark VM more than the arithmetic); ask for transparent huge pages on
-// the untouched buffer (THP in "madvise" mode is Debian's default). Advisory:
-// failure changes nothing but speed.
-void adviseHugePages(const cv::Mat& m) {
-  if (m.empty()) return;
-  constexpr std::uintptr_t kHuge = 2u << 20;
-  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
-  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
-  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
-  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
 }
 
 template <typename F>
@@ -720,7 +706,7 @@ Status detail::reconstructCameraStaged(const CameraInfo& cam, const std::vector<
   }
   for (const cv::Mat* m : {&maps.normal_diffuse, &maps.albedo_diffuse, &maps.normal_specular,
                            &maps.albedo_specular, &maps.mask})
-    adviseHugePages(*m);
+    detail::adviseHugePages(*m);
   Outputs o;
   o.nd = diffuse ? maps.normal_diffuse.ptr<float>() : nullptr;
   o.ad = diffuse ? maps.albedo_diffuse.ptr<float>() : nullptr;

@@ -7,6 +7,8 @@
 
 #include <opencv2/imgproc.hpp>
 
+#include "map_io.h"
+
 namespace polarig::reconstruction::detail {
 
 namespace {
@@ -15,7 +17,7 @@ constexpr double kWindowSigma = 1.5;  // Gaussian window on the block grid (6 px
 }  // namespace
 
 nlohmann::json estimateExponent(const cv::Mat& block_sums, const cv::Mat& mask, cv::Mat& exponent) {
-  exponent.create(mask.size(), CV_32FC1);
+  createHuge(exponent, mask.rows, mask.cols, CV_32FC1);
   exponent.setTo(cv::Scalar::all(0));
   const cv::Size small = block_sums.size();
   cv::Mat low = block_sums * (1.0 / (kDecimate * kDecimate)), win;  // block means
