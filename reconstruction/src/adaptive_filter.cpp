@@ -4,6 +4,8 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstdio>
+#include <string>
 #include <thread>
 
 #include <opencv2/imgproc.hpp>
@@ -25,6 +27,12 @@ constexpr double kFamily[] = {0, 0.4, 0.5, 0.6, 0.75, 0.9, 1.0, 1.25, 1.5, 1.75,
 // the best error against 1.09x).
 constexpr int kTile = 48;               // evaluated core of a tile, px
 constexpr double kEvalPixels = 131072;  // about this many pixels are evaluated per map
+// A width per region: a tile keeps the take's width unless its own risk
+// curve gains at least this fraction of its RMS angle at another width (a
+// flat or noisy curve is no reason to change), and a tile of fewer valid
+// pixels than this keeps it too (too few for a stable estimate).
+constexpr double kRegionMinGain = 0.03;
+constexpr double kRegionMinPixels = 768;
 
 struct Sums {
   std::vector<double> risk;    // per candidate: sum w (|P (y - f_s)|^2 + (2 h0 / m_s - 1) tr(P C))
@@ -53,8 +61,27 @@ double quad(const Sym& m, const double* u) {
 
 int kernelRadius(double sigma_px) { return static_cast<int>(std::ceil(2.5 * sigma_px)); }
 
+double smoothingAmount(double sigma_px) { return 1 - centreTap(sigma_px); }
+
+void WidthMap::weightRow(int y, int cols, float* out) const {
+  const int gr = weight.rows, gc = weight.cols;
+  const double fy = std::clamp((y - cy0) / step, 0.0, static_cast<double>(gr - 1));
+  const int iy = static_cast<int>(fy), iy1 = std::min(iy + 1, gr - 1);
+  const float ty = static_cast<float>(fy - iy);
+  const float* r0 = weight.ptr<float>(iy);
+  const float* r1 = weight.ptr<float>(iy1);
+  const double inv_step = 1.0 / step;
+  for (int x = 0; x < cols; ++x) {
+    const double fx = std::clamp((x - cx0) * inv_step, 0.0, static_cast<double>(gc - 1));
+    const int ix = static_cast<int>(fx), ix1 = std::min(ix + 1, gc - 1);
+    const float tx = static_cast<float>(fx - ix);
+    const float a = r0[ix] + (r0[ix1] - r0[ix]) * tx, b = r1[ix] + (r1[ix1] - r1[ix]) * tx;
+    out[x] = a + (b - a) * ty;
+  }
+}
+
 WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::array<Lin, 3>& num,
-                        const NoiseModel& noise, double max_sigma_px, int threads) {
+                        const NoiseModel& noise, double max_sigma_px, int threads, bool per_region) {
   std::vector<double> family;
   for (double s : kFamily)
     if (s <= max_sigma_px + 1e-9) family.push_back(s);
@@ -85,12 +112,22 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
   const double fraction = valid > 0 ? std::min(1.0, kEvalPixels / valid) : 1.0;
   const int step = std::max(kTile, static_cast<int>(std::lround(kTile / std::sqrt(fraction))));
   std::vector<cv::Rect> tiles;
+  std::vector<cv::Point> tile_cell;  // the tile's place in the grid
   const int ox = (vectors.cols % step) / 2, oy = (vectors.rows % step) / 2;
-  for (int y = oy; y < vectors.rows; y += step)
-    for (int x = ox; x < vectors.cols; x += step) {
+  int grid_cols = 0, grid_rows = 0;
+  for (int y = oy; y < vectors.rows; y += step, ++grid_rows) {
+    grid_cols = 0;
+    for (int x = ox; x < vectors.cols; x += step, ++grid_cols) {
       const cv::Rect core = cv::Rect(x, y, kTile, kTile) & cv::Rect(0, 0, vectors.cols, vectors.rows);
-      if (core.area() > 0 && cv::countNonZero(mask(core)) > 0) tiles.push_back(core);
+      if (core.area() > 0 && cv::countNonZero(mask(core)) > 0) {
+        tiles.push_back(core);
+        tile_cell.emplace_back(grid_cols, grid_rows);
+      }
     }
+  }
+  // Per tile: its selection term per candidate and its evaluated pixels.
+  std::vector<std::vector<double>> tile_select(per_region ? tiles.size() : 0);
+  std::vector<double> tile_pixels(tiles.size(), 0.0);
   std::vector<double> h0(nc);
   for (std::size_t c = 0; c < nc; ++c) h0[c] = centreTap(family[c]);
 
@@ -164,6 +201,11 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
       const double n_tile = static_cast<double>(px.size());
       auto tileTerm = [&](double sum) { return n_tile * std::sqrt(std::max(sum / n_tile, 0.0)); };
       s.select_trace += tileTerm(tile_trace);
+      tile_pixels[i] = n_tile;
+      if (per_region) {
+        tile_select[i].assign(nc, 0.0);
+        tile_select[i][0] = tileTerm(tile_trace);
+      }
       for (std::size_t c = 1; c < nc; ++c) {
         const double sg = family[c];
         const int rc = kernelRadius(sg);
@@ -184,6 +226,7 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
         }
         s.risk[c] += acc;
         s.select[c] += tileTerm(acc);
+        if (per_region) tile_select[i][c] = tileTerm(acc);
       }
     }
   };
@@ -226,28 +269,32 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
   // below about 0.75 px the kernel's neighbour taps, and the risk with them,
   // change far from quadratically in sigma (a parabola in sigma through 0,
   // 0.5, 0.75 put the minimum at 0.34 px, where the filter does nothing).
-  if (best > 0 && best + 1 < nc) {
+  // `risk_at` (when set): the reported risk (mean squared angle) there.
+  auto refine = [&](const std::vector<double>& sel, std::size_t b, double* risk_at) {
+    if (!(b > 0 && b + 1 < nc)) return family[b];
     auto amount = [&](std::size_t c) { return 1 - h0[c]; };
-    const double x0 = amount(best - 1), x1 = amount(best), x2 = amount(best + 1);
-    const double y0 = select[best - 1], y1 = select[best], y2 = select[best + 1];
+    const double x0 = amount(b - 1), x1 = amount(b), x2 = amount(b + 1);
+    const double y0 = sel[b - 1], y1 = sel[b], y2 = sel[b + 1];
     const double d01 = (y1 - y0) / (x1 - x0), d12 = (y2 - y1) / (x2 - x1);
     const double a = (d12 - d01) / (x2 - x0);
-    if (a > 0 && x0 < x1 && x1 < x2) {
-      const double b = d01 - a * (x0 + x1);
-      const double t = std::clamp(-b / (2 * a), x0, x2);
-      // The reported risk (mean squared angle) at t: its own parabola.
-      const double r0 = risk[best - 1], r1 = risk[best], r2 = risk[best + 1];
+    if (!(a > 0 && x0 < x1 && x1 < x2)) return family[b];
+    const double bb = d01 - a * (x0 + x1);
+    const double t = std::clamp(-bb / (2 * a), x0, x2);
+    if (risk_at) {
+      const double r0 = risk[b - 1], r1 = risk[b], r2 = risk[b + 1];
       const double e01 = (r1 - r0) / (x1 - x0), e12 = (r2 - r1) / (x2 - x1);
-      best_risk = std::max(0.0, r1 + e01 * (t - x1) + (e12 - e01) / (x2 - x0) * (t - x0) * (t - x1));
-      // Back to sigma: 1 - h0 grows with sigma; bisection between the neighbours.
-      double lo = family[best - 1], hi = family[best + 1];
-      for (int i = 0; i < 40; ++i) {
-        const double mid = 0.5 * (lo + hi);
-        (1 - centreTap(mid) < t ? lo : hi) = mid;
-      }
-      sigma = 0.5 * (lo + hi);
+      *risk_at = std::max(0.0, r1 + e01 * (t - x1) + (e12 - e01) / (x2 - x0) * (t - x0) * (t - x1));
     }
-  }
+    // Back to sigma: 1 - h0 grows with sigma; bisection between the neighbours.
+    double lo = family[b - 1], hi = family[b + 1];
+    for (int i = 0; i < 40; ++i) {
+      const double mid = 0.5 * (lo + hi);
+      (1 - centreTap(mid) < t ? lo : hi) = mid;
+    }
+    return 0.5 * (lo + hi);
+  };
+  const double take_sigma = refine(select, best, &best_risk);
+  sigma = take_sigma;
   auto deg = [](double r2) { return std::sqrt(std::max(0.0, r2)) * 180.0 / M_PI; };
   for (std::size_t c = 0; c < nc; ++c) cands.push_back({{"sigma_px", family[c]}, {"rms_deg", deg(risk[c])}});
   out.sigma_px = sigma;
@@ -258,6 +305,95 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
               {"at_family_edge", best + 1 == nc && nc > 1},
               {"evaluated_pixels", total.pixels},
               {"candidates", cands}};
+  if (!per_region) return out;
+
+  // A width per region: each tile of enough pixels whose own risk curve gains
+  // enough takes its own minimum; the rest keep the take's width. Then the
+  // median of each tile's 3x3 neighbourhood (tiles with pixels only), so one
+  // tile's noisy curve does not make a patch of its own.
+  cv::Mat own(grid_rows, grid_cols, CV_64F, cv::Scalar(take_sigma));
+  cv::Mat present(grid_rows, grid_cols, CV_8U, cv::Scalar(0));
+  int own_estimate = 0, kept_flat = 0, kept_few = 0;
+  for (std::size_t i = 0; i < tiles.size(); ++i) {
+    if (tile_pixels[i] < 1) continue;
+    const cv::Point cell = tile_cell[i];
+    present.at<std::uint8_t>(cell) = 1;
+    if (tile_pixels[i] < kRegionMinPixels) {
+      ++kept_few;
+      continue;
+    }
+    const std::vector<double>& sel = tile_select[i];
+    const std::size_t bc = static_cast<std::size_t>(std::min_element(sel.begin(), sel.end()) - sel.begin());
+    const double gain = sel[best] > 0 ? (sel[best] - sel[bc]) / sel[best] : 0.0;
+    if (!(gain >= kRegionMinGain)) {
+      ++kept_flat;
+      continue;
+    }
+    own.at<double>(cell) = refine(sel, bc, nullptr);
+    ++own_estimate;
+  }
+  cv::Mat regular(grid_rows, grid_cols, CV_64F, cv::Scalar(take_sigma));
+  std::vector<double> widths, near;
+  for (int gy = 0; gy < grid_rows; ++gy)
+    for (int gx = 0; gx < grid_cols; ++gx) {
+      if (!present.at<std::uint8_t>(gy, gx)) continue;
+      near.clear();
+      for (int dy = -1; dy <= 1; ++dy)
+        for (int dx = -1; dx <= 1; ++dx) {
+          const int y = gy + dy, x = gx + dx;
+          if (y >= 0 && y < grid_rows && x >= 0 && x < grid_cols && present.at<std::uint8_t>(y, x))
+            near.push_back(own.at<double>(y, x));
+        }
+      std::nth_element(near.begin(), near.begin() + static_cast<std::ptrdiff_t>(near.size() / 2), near.end());
+      const double w = near[near.size() / 2];
+      regular.at<double>(gy, gx) = w;
+      widths.push_back(w);
+    }
+  if (widths.empty()) return out;
+  WidthMap& map = out.regions;
+  map.lo = *std::min_element(widths.begin(), widths.end());
+  map.hi = *std::max_element(widths.begin(), widths.end());
+  map.step = step;
+  map.cx0 = ox + 0.5 * kTile;
+  map.cy0 = oy + 0.5 * kTile;
+  const double t_lo = smoothingAmount(map.lo), t_hi = smoothingAmount(map.hi);
+  if (map.hi > map.lo) {
+    map.weight.create(grid_rows, grid_cols, CV_32F);
+    for (int gy = 0; gy < grid_rows; ++gy)
+      for (int gx = 0; gx < grid_cols; ++gx)
+        map.weight.at<float>(gy, gx) =
+            static_cast<float>((smoothingAmount(regular.at<double>(gy, gx)) - t_lo) / (t_hi - t_lo));
+  }
+  // Summary: the widths' spread and the fraction of tiles per width (the
+  // take's own, else the nearest of the family).
+  json per_width = json::object();
+  const double n = static_cast<double>(widths.size());
+  for (double w : widths) {
+    std::string key = "take";
+    if (std::abs(w - take_sigma) > 1e-9) {
+      const double* nearest = &family[0];
+      for (const double& f : family)
+        if (std::abs(f - w) < std::abs(*nearest - w)) nearest = &f;
+      char buf[16];
+      std::snprintf(buf, sizeof buf, "%.2f", *nearest);
+      key = buf;
+    }
+    per_width[key] = per_width.value(key, 0.0) + 1.0 / n;
+  }
+  std::vector<double> sorted = widths;
+  std::sort(sorted.begin(), sorted.end());
+  out.info["regions"] = {{"tiles", widths.size()},
+                         {"tile_px", kTile},
+                         {"tile_step_px", step},
+                         {"grid_origin_px", json::array({ox, oy})},
+                         {"own_estimate", own_estimate},
+                         {"kept_take_flat", kept_flat},
+                         {"kept_take_few_pixels", kept_few},
+                         {"min_sigma_px", sorted.front()},
+                         {"median_sigma_px", sorted[sorted.size() / 2]},
+                         {"max_sigma_px", sorted.back()},
+                         {"filtered_at_px", map.active() ? json::array({map.lo, map.hi}) : json::array({take_sigma})},
+                         {"fraction_of_tiles", per_width}};
   return out;
 }
 

@@ -42,15 +42,35 @@ struct NoiseModel {
   float read_var = 4;             // one frame's read noise variance, DN^2 (+ ambient photons without dark)
 };
 
+// A width per region: the width each evaluated tile chose (regularised), as
+// a weight between two filtered maps, interpolated bilinearly between the
+// tiles' centres so the blend has no seam (docs/reconstruction.md "A width
+// per region"). Empty (lo == hi) when every tile kept the take's width.
+struct WidthMap {
+  double lo = 0, hi = 0;  // the two widths the maps are filtered at, px
+  int step = 0;           // tile grid spacing, px
+  double cx0 = 0, cy0 = 0;  // centre of the grid's first tile, px
+  cv::Mat weight;         // CV_32F, grid rows x cols: 0 = lo, 1 = hi, in the amount of smoothing 1 - h0
+  bool active() const { return hi > lo && !weight.empty(); }
+  // Row y of the per-pixel weight toward `hi` into out[0..cols).
+  void weightRow(int y, int cols, float* out) const;
+};
+
 struct WidthChoice {
   double sigma_px = 0;
   nlohmann::json info;  // method, chosen width, candidates and their risk, estimated residual error
+  WidthMap regions;     // set when chooseWidth was asked for a width per region
 };
 
 // `vectors`: CV_32FC3 (z, y, x), zero where `mask` is 0. `num`: the plan's
 // numerators of those vectors (x, y, z). `max_sigma_px` bounds the family.
+// `per_region`: also a width per tile (WidthChoice::regions, info "regions").
 WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::array<Lin, 3>& num,
-                        const NoiseModel& noise, double max_sigma_px, int threads);
+                        const NoiseModel& noise, double max_sigma_px, int threads, bool per_region = false);
+
+// 1 - the centre tap of the 2D Gaussian of sigma_px as finishNormals cuts it:
+// the amount of smoothing (0 for no filter), in which widths are interpolated.
+double smoothingAmount(double sigma_px);
 
 // The filter of finishNormals: radius ceil(2.5 sigma), BORDER_REPLICATE.
 int kernelRadius(double sigma_px);

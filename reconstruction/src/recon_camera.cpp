@@ -344,29 +344,63 @@ void parallelRows(int height, int threads, F&& f) {
 // for float images is 4 sigma: ~30 % more work for weights below 1 %), and
 // through a half-resolution grid from 3 px on.
 void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, double sigma_px, bool half_vector,
-                   const Params& p, int threads) {
-  const cv::Mat* source = &vectors;
-  // Wide: the half-resolution grid, expanded row by row below (no full-size
-  // intermediate to write and read back).
-  const bool wide = sigma_px >= detail::kWideSigmaPx;
-  detail::HalfResGrid grid;
-  if (wide) {
-    detail::halfResGrid(vectors, sigma_px, threads, grid);
-  } else if (sigma_px > 0) {
-    detail::gaussianFilter(vectors, scratch, sigma_px, threads);
-    source = &scratch;
-  }
+                   const Params& p, int threads, const detail::WidthMap* regions = nullptr) {
+  // One filtered copy of the vectors per width: none (the vectors
+  // themselves), direct into a scratch image, or (wide) the half-resolution
+  // grid, expanded row by row below (no full-size intermediate to write and
+  // read back). A width per region filters at two widths and blends them per
+  // pixel (WidthMap::weightRow).
+  struct Filtered {
+    const cv::Mat* source = nullptr;
+    bool wide = false;
+    detail::HalfResGrid grid;
+  };
+  const bool blend = regions && regions->active();
+  cv::Mat scratch_hi;
+  Filtered f[2];
+  auto prepare = [&](Filtered& out, double sigma, cv::Mat& dst) {
+    out.source = &vectors;
+    out.wide = sigma >= detail::kWideSigmaPx;
+    if (out.wide) {
+      detail::halfResGrid(vectors, sigma, threads, out.grid);
+    } else if (sigma > 0) {
+      detail::gaussianFilter(vectors, dst, sigma, threads);
+      out.source = &dst;
+    }
+  };
+  prepare(f[0], blend ? regions->lo : sigma_px, scratch);
+  if (blend) prepare(f[1], regions->hi, scratch_hi);
   parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
     std::vector<float> planes(4 * static_cast<std::size_t>(kChunk));
     float* qx = planes.data();
     float* qy = qx + kChunk;
     float* qz = qy + kChunk;
     float* ok = qz + kChunk;
-    std::vector<float> expanded(wide ? 3 * static_cast<std::size_t>(vectors.cols) : 0), expand_tmp;
+    const std::size_t row_floats = 3 * static_cast<std::size_t>(vectors.cols);
+    std::vector<float> expanded[2], expand_tmp, weight(blend ? static_cast<std::size_t>(vectors.cols) : 0),
+        blended(blend ? row_floats : 0);
+    for (int k = 0; k < (blend ? 2 : 1); ++k)
+      if (f[k].wide) expanded[k].resize(row_floats);
+    auto rowOf = [&](int k, int y) -> const float* {
+      if (!f[k].wide) return f[k].source->ptr<float>(y);
+      detail::expandRow(f[k].grid, y, expanded[k].data(), expand_tmp);
+      return expanded[k].data();
+    };
     for (int y = y0; y < y1; ++y) {
+      const float* in_row = rowOf(0, y);
+      if (blend) {
+        const float* hi_row = rowOf(1, y);
+        regions->weightRow(y, vectors.cols, weight.data());
+        for (int x = 0; x < vectors.cols; ++x) {
+          const float w = weight[static_cast<std::size_t>(x)];
+          for (int c = 0; c < 3; ++c) {
+            const std::size_t i = 3 * static_cast<std::size_t>(x) + static_cast<std::size_t>(c);
+            blended[i] = in_row[i] + w * (hi_row[i] - in_row[i]);
+          }
+        }
+        in_row = blended.data();
+      }
       const RowRays r = rowRays(p, y);
-      if (wide) detail::expandRow(grid, y, expanded.data(), expand_tmp);
-      const float* in_row = wide ? expanded.data() : source->ptr<float>(y);
       float* row = vectors.ptr<float>(y);
       const std::uint8_t* m = mask.ptr<std::uint8_t>(y);
       for (int x0 = 0; x0 < vectors.cols; x0 += kChunk) {
@@ -768,10 +802,13 @@ Status detail::reconstructCameraStaged(const CameraInfo& cam, const std::vector<
         filters[name]["note"] = "smooth_sigma_px set: noise correlated between pixels, width not estimated";
     } else {
       const double c0 = nowMs();
-      detail::WidthChoice c = detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads);
+      detail::WidthChoice c =
+          detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads, opt.per_region_filter);
       width_choice_ms += nowMs() - c0;
       sigma = c.sigma_px;
       filters[name] = std::move(c.info);
+      finishNormals(vectors, maps.filter_scratch, maps.mask, sigma, half_vector, p, threads, &c.regions);
+      return sigma;
     }
     finishNormals(vectors, maps.filter_scratch, maps.mask, sigma, half_vector, p, threads);
     return sigma;

@@ -224,6 +224,30 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   const json filters = maps.info["parameters"]["normal_filters"];  // a copy: the sweep reuses maps
   EXPECT_EQ(filters["diffuse"]["method"], "sure");
   EXPECT_EQ(filters["specular"]["method"], "sure");
+  // A width per region (ReconOptions::per_region_filter) on the same take.
+  ReconOptions regional = opt;
+  regional.per_region_filter = true;
+  const Errors reg = errors(r, regional, maps);
+  const json reg_filters = maps.info["parameters"]["normal_filters"];
+  for (const char* m : {"diffuse", "specular"}) {
+    ASSERT_TRUE(reg_filters[m].contains("regions")) << m;
+    EXPECT_EQ(reg_filters[m]["sigma_px"], filters[m]["sigma_px"]) << m << ": the take's width is the same";
+  }
+  auto regionSummary = [&](const char* m) {
+    const json& g = reg_filters[m]["regions"];
+    char buf[160];
+    std::snprintf(buf, sizeof buf, "%.2f/%.2f/%.2f px, %d of %d tiles own", g["min_sigma_px"].get<double>(),
+                  g["median_sigma_px"].get<double>(), g["max_sigma_px"].get<double>(),
+                  g["own_estimate"].get<int>(), g["tiles"].get<int>());
+    return std::string(buf);
+  };
+  std::printf("  %s per region / per take: diffuse %.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s), specular "
+              "%.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s)\n",
+              caseName(k).c_str(), reg.diffuse, def.diffuse, 100 * (reg.diffuse / def.diffuse - 1), reg.diffuse_r2,
+              def.diffuse_r2, regionSummary("diffuse").c_str(), reg.specular, def.specular,
+              100 * (reg.specular / def.specular - 1), reg.specular_r2, def.specular_r2,
+              regionSummary("specular").c_str());
+  if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", reg_filters.dump().c_str());
   // The sweep with the truth: 0, 0.4-0.6 px in 0.1 px (0.25 px is no filter
   // at all: its neighbour taps are 3e-4), 0.75-3 px in 0.25, then 3.5, 4, 5, 6.
   // Per region: every 32 px tile (11 mm) at its own best width of the sweep.

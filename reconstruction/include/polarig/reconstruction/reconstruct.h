@@ -44,6 +44,12 @@ struct ReconOptions {
   // docs/reconstruction.md "Denoising".
   std::optional<double> diffuse_normal_sigma_px;
   std::optional<double> specular_normal_sigma_px;
+  // With a width chosen from the data: also a width per region (each
+  // evaluated tile's own risk curve, regularised), the map filtered at the
+  // tiles' narrowest and widest width and blended per pixel by a smooth
+  // weight map. Off by default: measured on the skin takes, not better
+  // enough (docs/reconstruction.md "A width per region").
+  bool per_region_filter = false;
   // The Phong exponent map from the gradient shots (specular_exponent.exr),
   // where the specular signal allows (docs/reconstruction.md).
   bool specular_exponent = true;
