@@ -27,11 +27,11 @@ constexpr double kFamily[] = {0, 0.4, 0.5, 0.6, 0.75, 0.9, 1.0, 1.25, 1.5, 1.75,
 // the best error against 1.09x).
 constexpr int kTile = 48;               // evaluated core of a tile, px
 constexpr double kEvalPixels = 131072;  // about this many pixels are evaluated per map
-// A width per region: a tile keeps the take's width unless its own risk
-// curve gains at least this fraction of its RMS angle at another width (a
-// flat or noisy curve is no reason to change), and a tile of fewer valid
-// pixels than this keeps it too (too few for a stable estimate).
-constexpr double kRegionMinGain = 0.03;
+// A width per region: a tile's width is shrunk this far from its own risk
+// curve's minimum toward the take's width (one tile's curve is noisy), and a
+// tile of fewer valid pixels than this keeps the take's (too few for a
+// stable estimate).
+constexpr double kRegionShrink = 0.5;
 constexpr double kRegionMinPixels = 768;
 
 struct Sums {
@@ -307,48 +307,31 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
               {"candidates", cands}};
   if (!per_region) return out;
 
-  // A width per region: each tile of enough pixels whose own risk curve gains
-  // enough takes its own minimum; the rest keep the take's width. Then the
-  // median of each tile's 3x3 neighbourhood (tiles with pixels only), so one
-  // tile's noisy curve does not make a patch of its own.
-  cv::Mat own(grid_rows, grid_cols, CV_64F, cv::Scalar(take_sigma));
-  cv::Mat present(grid_rows, grid_cols, CV_8U, cv::Scalar(0));
-  int own_estimate = 0, kept_flat = 0, kept_few = 0;
+  // A width per region: each tile of enough pixels takes the width half-way
+  // (in sigma) between its own risk curve's minimum and the take's width, the
+  // rest keep the take's. Measured on the skin takes (docs/reconstruction.md
+  // "A width per region"): the tile's own minimum alone was worse than the
+  // take's width on relief-free takes (specular +5.5 %: a tile's curve is
+  // noisy), a 3x3 median over the tiles or keeping the take's width unless a
+  // tile gains 3 % lost most of the gain on relief (1.2 % at best, against
+  // 10.6 % half-way).
+  cv::Mat regular(grid_rows, grid_cols, CV_64F, cv::Scalar(take_sigma));
+  std::vector<double> widths;
+  int own_estimate = 0, kept_few = 0;
   for (std::size_t i = 0; i < tiles.size(); ++i) {
     if (tile_pixels[i] < 1) continue;
-    const cv::Point cell = tile_cell[i];
-    present.at<std::uint8_t>(cell) = 1;
+    double w = take_sigma;
     if (tile_pixels[i] < kRegionMinPixels) {
       ++kept_few;
-      continue;
+    } else {
+      const std::vector<double>& sel = tile_select[i];
+      const std::size_t bc = static_cast<std::size_t>(std::min_element(sel.begin(), sel.end()) - sel.begin());
+      w = take_sigma + kRegionShrink * (refine(sel, bc, nullptr) - take_sigma);
+      ++own_estimate;
     }
-    const std::vector<double>& sel = tile_select[i];
-    const std::size_t bc = static_cast<std::size_t>(std::min_element(sel.begin(), sel.end()) - sel.begin());
-    const double gain = sel[best] > 0 ? (sel[best] - sel[bc]) / sel[best] : 0.0;
-    if (!(gain >= kRegionMinGain)) {
-      ++kept_flat;
-      continue;
-    }
-    own.at<double>(cell) = refine(sel, bc, nullptr);
-    ++own_estimate;
+    regular.at<double>(tile_cell[i]) = w;
+    widths.push_back(w);
   }
-  cv::Mat regular(grid_rows, grid_cols, CV_64F, cv::Scalar(take_sigma));
-  std::vector<double> widths, near;
-  for (int gy = 0; gy < grid_rows; ++gy)
-    for (int gx = 0; gx < grid_cols; ++gx) {
-      if (!present.at<std::uint8_t>(gy, gx)) continue;
-      near.clear();
-      for (int dy = -1; dy <= 1; ++dy)
-        for (int dx = -1; dx <= 1; ++dx) {
-          const int y = gy + dy, x = gx + dx;
-          if (y >= 0 && y < grid_rows && x >= 0 && x < grid_cols && present.at<std::uint8_t>(y, x))
-            near.push_back(own.at<double>(y, x));
-        }
-      std::nth_element(near.begin(), near.begin() + static_cast<std::ptrdiff_t>(near.size() / 2), near.end());
-      const double w = near[near.size() / 2];
-      regular.at<double>(gy, gx) = w;
-      widths.push_back(w);
-    }
   if (widths.empty()) return out;
   WidthMap& map = out.regions;
   map.lo = *std::min_element(widths.begin(), widths.end());
@@ -387,7 +370,6 @@ WidthChoice chooseWidth(const cv::Mat& vectors, const cv::Mat& mask, const std::
                          {"tile_step_px", step},
                          {"grid_origin_px", json::array({ox, oy})},
                          {"own_estimate", own_estimate},
-                         {"kept_take_flat", kept_flat},
                          {"kept_take_few_pixels", kept_few},
                          {"min_sigma_px", sorted.front()},
                          {"median_sigma_px", sorted[sorted.size() / 2]},
