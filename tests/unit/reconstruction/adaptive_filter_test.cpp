@@ -185,6 +185,74 @@ TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
   EXPECT_LE(def.specular, 1.1 * best_s) << "specular: chosen " << chosen_s << " px, best " << at_s << " px";
 }
 
+// A width per region (ReconOptions::per_region_filter) on a take whose left
+// half is 4x dimmer than its right (two renders, each pixel's noise that of
+// its own exposure, spliced at a column): the tiles must choose different
+// widths, the maps are blended between them without a seam at the tiles'
+// borders, and the take's width and the error stay those of the per-take
+// filter or better.
+TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
+  Rendered r = render(Case{"15", 1.0, 3}, 11);
+  const Rendered dim = render(Case{"15", 0.25, 3}, 12);
+  const int split = r.cam.width / 2;
+  for (std::size_t s = 0; s < r.shots.size(); ++s)
+    dim.shots[s].image.colRange(0, split).copyTo(r.shots[s].image.colRange(0, split));
+  ReconOptions opt;
+  CameraMaps maps;
+  const Errors take = errors(r, opt, maps);
+  const json take_filters = maps.info["parameters"]["normal_filters"];
+  const cv::Mat take_specular = maps.normal_specular.clone();
+  opt.per_region_filter = true;
+  const Errors regional = errors(r, opt, maps);
+  const json filters = maps.info["parameters"]["normal_filters"];
+  for (const char* m : {"diffuse", "specular"}) {
+    SCOPED_TRACE(m);
+    ASSERT_TRUE(filters[m].contains("regions"));
+    const json& g = filters[m]["regions"];
+    std::printf("%s per region: %s\n", m, g.dump().c_str());
+    EXPECT_EQ(filters[m]["sigma_px"], take_filters[m]["sigma_px"]);
+    EXPECT_LE(g["min_sigma_px"].get<double>(), g["median_sigma_px"].get<double>());
+    EXPECT_LE(g["median_sigma_px"].get<double>(), g["max_sigma_px"].get<double>());
+    double fractions = 0;
+    for (const auto& [w, f] : g["fraction_of_tiles"].items()) fractions += f.get<double>();
+    EXPECT_NEAR(fractions, 1.0, 1e-9);
+  }
+  const json& spec = filters["specular"]["regions"];
+  ASSERT_EQ(spec["filtered_at_px"].size(), 2u) << "the dim and the bright half should want different widths";
+  std::printf("per region / per take: diffuse %.3f / %.3f deg, specular %.3f / %.3f deg\n", regional.diffuse,
+              take.diffuse, regional.specular, take.specular);
+  EXPECT_LE(regional.specular, 1.03 * take.specular);  // measured +1.1 % on this smooth head (3 deg relief)
+  EXPECT_LE(regional.diffuse, 1.01 * take.diffuse);
+  // No seam: the change from the per-take map (the blend's effect, without
+  // most of the noise both share) steps between horizontally adjacent pixels
+  // no more on the columns across the tiles' borders than on those in between
+  // (a width constant per tile would step there: measured 1.32x with the
+  // nearest tile's weight instead of the bilinear one). Inside the head.
+  const int step = spec["tile_step_px"].get<int>(), ox = spec["grid_origin_px"][0].get<int>();
+  cv::Mat inner;
+  cv::erode(maps.mask, inner, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(7, 7)));
+  const cv::Mat change = maps.normal_specular - take_specular;
+  double border = 0, elsewhere = 0;
+  std::size_t n_border = 0, n_elsewhere = 0;
+  for (int y = 0; y < change.rows; ++y)
+    for (int x = 1; x < change.cols; ++x) {
+      if (!inner.at<std::uint8_t>(y, x) || !inner.at<std::uint8_t>(y, x - 1) || std::abs(x - split) < 4) continue;
+      const double jump = cv::norm(change.at<cv::Vec3f>(y, x) - change.at<cv::Vec3f>(y, x - 1));
+      if (((x - ox) % step + step) % step == 0) {
+        border += jump;
+        ++n_border;
+      } else {
+        elsewhere += jump;
+        ++n_elsewhere;
+      }
+    }
+  ASSERT_GT(n_border, 100u);
+  ASSERT_GT(n_elsewhere, 100u);
+  const double ratio = (border / static_cast<double>(n_border)) / (elsewhere / static_cast<double>(n_elsewhere));
+  std::printf("step of the change across tile borders / elsewhere: %.3f\n", ratio);
+  EXPECT_LT(ratio, 1.15);
+}
+
 // The Phong exponent map against the exponent the head was rendered with:
 // mean relative error <= 20 % where ks is at least its median, and most of
 // those pixels estimated.
