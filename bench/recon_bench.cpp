@@ -312,6 +312,27 @@ int main(int argc, char** argv) {
               maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>(),
               maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter),
               bench::median(choice), loadNow().c_str());
+  {
+    // A width per region (ReconOptions::per_region_filter) against the
+    // per-take filter, alternated in one run so both see the same load.
+    ReconOptions regional = opt;
+    regional.per_region_filter = true;
+    std::vector<double> take_ms, region_ms;
+    nlohmann::json regions;
+    for (int i = 0; i < runs; ++i)
+      for (int which = 0; which < 2; ++which) {
+        if (!reconstructCameraInto(cam, shots, {}, which ? regional : opt, maps)) return 1;
+        (which ? region_ms : take_ms).push_back(maps.info["timing"]["normal_filter_ms"].get<double>());
+        if (which) regions = maps.info["parameters"]["normal_filters"];
+      }
+    auto filteredAt = [&](const char* m) {
+      return regions[m].contains("regions") ? regions[m]["regions"]["filtered_at_px"].dump() : std::string("-");
+    };
+    std::printf("normal filters, width per region (filtered at diffuse %s, specular %s px): median %.1f ms against "
+                "%.1f ms per take, ratio %.2f   [%s]\n",
+                filteredAt("diffuse").c_str(), filteredAt("specular").c_str(), bench::median(region_ms),
+                bench::median(take_ms), bench::median(region_ms) / bench::median(take_ms), loadNow().c_str());
+  }
   std::printf("motion check:                 median %.1f ms   [%s]\n", bench::median(motion), loadNow().c_str());
   std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)   [%s]\n",
               bench::median(wall), loadNow().c_str());
