@@ -576,6 +576,9 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       recon->add_option("--specular-sigma", recon_sigma_s,
                         "Gaussian filter of the specular normals, pixels (0: off; default: chosen per take)")
           ->check(CLI::Range(0.0, 20.0));
+  bool recon_per_region = false;
+  recon->add_flag("--per-region-filter", recon_per_region,
+                  "with a width chosen from the data: also a width per region of the map, blended without seams");
   bool recon_no_geometry = false, recon_geometry_only = false, recon_uncalibrated = false;
   const geometry::GeometryOptions geometry_defaults;
   double recon_lambda = geometry_defaults.refine.lambda;
@@ -597,6 +600,7 @@ int runPolarig(int argc, char** argv, std::ostream& out, std::ostream& err) {
       o.threads = recon_threads;
       if (recon_sd_opt->count()) o.diffuse_normal_sigma_px = recon_sigma_d;
       if (recon_ss_opt->count()) o.specular_normal_sigma_px = recon_sigma_s;
+      o.per_region_filter = recon_per_region;
       if (!batch.sessions.empty()) {
         if (!recon_dir.empty()) {
           ctx.err() << "polarig: reconstruct: give TAKE_DIR or --session, not both\n";
