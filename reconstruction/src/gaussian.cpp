@@ -130,6 +130,12 @@ void halfResGrid(const cv::Mat& src, double sigma_px, int threads, HalfResGrid& 
   bandedGaussian(grid.low, grid.filtered, static_cast<int>(std::ceil(3 * sigma_l)), sigma_l, threads);
 }
 
+void filterGrid(const HalfResGrid& grid, double sigma_px, int threads, cv::Mat& filtered) {
+  CV_Assert(sigma_px * sigma_px > 2);
+  const double sigma_l = std::sqrt(sigma_px * sigma_px - 2) / 2;
+  bandedGaussian(grid.low, filtered, static_cast<int>(std::ceil(3 * sigma_l)), sigma_l, threads);
+}
+
 void expandRow(const HalfResGrid& grid, int y, float* row, std::vector<float>& tmp) {
   const cv::Mat& low = grid.filtered;
   const int ch = low.channels(), wl = low.cols, hl = low.rows, w = grid.size.width;

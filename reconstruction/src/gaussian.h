@@ -37,6 +37,9 @@ struct HalfResGrid {
   cv::Size size;          // the full-resolution size
 };
 void halfResGrid(const cv::Mat& src, double sigma_px, int threads, HalfResGrid& grid);
+// grid.low's Gaussian for another width (>= kWideSigmaPx) into `filtered`:
+// two wide widths share one decimation (a width per region blends them).
+void filterGrid(const HalfResGrid& grid, double sigma_px, int threads, cv::Mat& filtered);
 // Row y of the filtered full-resolution image into `row` (size.width x
 // channels floats); `tmp` is scratch.
 void expandRow(const HalfResGrid& grid, int y, float* row, std::vector<float>& tmp);

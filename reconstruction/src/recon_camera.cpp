@@ -368,8 +368,34 @@ void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, doub
       out.source = &dst;
     }
   };
-  prepare(f[0], blend ? regions->lo : sigma_px, scratch);
-  if (blend) prepare(f[1], regions->hi, scratch_hi);
+  if (blend && regions->lo >= detail::kWideSigmaPx) {
+    // Both wide: one decimation, the two widths' Gaussians on the
+    // half-resolution grid, blended there (the weight varies over tens of
+    // pixels, so blending before the linear expansion is blending after it),
+    // then one expansion: the second width costs a quarter-size Gaussian.
+    f[0].source = &vectors;
+    f[0].wide = true;
+    detail::halfResGrid(vectors, regions->hi, threads, f[0].grid);
+    cv::Mat lo;
+    detail::filterGrid(f[0].grid, regions->lo, threads, lo);
+    cv::Mat& hi = f[0].grid.filtered;
+    parallelRows(hi.rows, threads, [&](int, int j0, int j1) {
+      std::vector<float> weight(static_cast<std::size_t>(vectors.cols));
+      for (int j = j0; j < j1; ++j) {
+        regions->weightRow(std::min(2 * j, vectors.rows - 1), vectors.cols, weight.data());
+        float* h = hi.ptr<float>(j);
+        const float* l = lo.ptr<float>(j);
+        for (int i = 0; i < hi.cols; ++i) {
+          const float w = weight[static_cast<std::size_t>(std::min(2 * i, vectors.cols - 1))];
+          for (int c = 0; c < 3; ++c) h[3 * i + c] = l[3 * i + c] + w * (h[3 * i + c] - l[3 * i + c]);
+        }
+      }
+    });
+  } else {
+    prepare(f[0], blend ? regions->lo : sigma_px, scratch);
+    if (blend) prepare(f[1], regions->hi, scratch_hi);
+  }
+  const bool blend_rows = blend && regions->lo < detail::kWideSigmaPx;
   parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
     std::vector<float> planes(4 * static_cast<std::size_t>(kChunk));
     float* qx = planes.data();
@@ -377,9 +403,9 @@ void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, doub
     float* qz = qy + kChunk;
     float* ok = qz + kChunk;
     const std::size_t row_floats = 3 * static_cast<std::size_t>(vectors.cols);
-    std::vector<float> expanded[2], expand_tmp, weight(blend ? static_cast<std::size_t>(vectors.cols) : 0),
-        blended(blend ? row_floats : 0);
-    for (int k = 0; k < (blend ? 2 : 1); ++k)
+    std::vector<float> expanded[2], expand_tmp, weight(blend_rows ? static_cast<std::size_t>(vectors.cols) : 0),
+        blended(blend_rows ? row_floats : 0);
+    for (int k = 0; k < (blend_rows ? 2 : 1); ++k)
       if (f[k].wide) expanded[k].resize(row_floats);
     auto rowOf = [&](int k, int y) -> const float* {
       if (!f[k].wide) return f[k].source->ptr<float>(y);
@@ -388,7 +414,7 @@ void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, doub
     };
     for (int y = y0; y < y1; ++y) {
       const float* in_row = rowOf(0, y);
-      if (blend) {
+      if (blend_rows) {
         const float* hi_row = rowOf(1, y);
         regions->weightRow(y, vectors.cols, weight.data());
         for (int x = 0; x < vectors.cols; ++x) {
