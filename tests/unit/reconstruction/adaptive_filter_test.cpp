@@ -191,9 +191,9 @@ TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
 // widths, the maps are blended between them without a seam at the tiles'
 // borders, and the take's width and the error stay those of the per-take
 // filter or better.
-TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
-  Rendered r = render(Case{"15", 1.0, 3}, 11);
-  const Rendered dim = render(Case{"15", 0.25, 3}, 12);
+void perRegionSplice(const Case& bright, const Case& darker, bool both_wide) {
+  Rendered r = render(bright, 11);
+  const Rendered dim = render(darker, 12);
   const int split = r.cam.width / 2;
   for (std::size_t s = 0; s < r.shots.size(); ++s)
     dim.shots[s].image.colRange(0, split).copyTo(r.shots[s].image.colRange(0, split));
@@ -219,6 +219,10 @@ TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
   }
   const json& spec = filters["specular"]["regions"];
   ASSERT_EQ(spec["filtered_at_px"].size(), 2u) << "the dim and the bright half should want different widths";
+  // Both widths from kWideSigmaPx on: blended on the half-resolution grid.
+  if (both_wide) {
+    ASSERT_GE(spec["filtered_at_px"][0].get<double>(), 3.0);
+  }
   std::printf("per region / per take: diffuse %.3f / %.3f deg, specular %.3f / %.3f deg\n", regional.diffuse,
               take.diffuse, regional.specular, take.specular);
   EXPECT_LE(regional.specular, 1.03 * take.specular);  // measured +1.1 % on this smooth head (3 deg relief)
@@ -251,6 +255,15 @@ TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
   const double ratio = (border / static_cast<double>(n_border)) / (elsewhere / static_cast<double>(n_elsewhere));
   std::printf("step of the change across tile borders / elsewhere: %.3f\n", ratio);
   EXPECT_LT(ratio, 1.15);
+}
+
+TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
+  perRegionSplice(Case{"15", 1.0, 3}, Case{"15", 0.25, 3}, false);
+}
+
+// Dim and smooth: every tile wants 3 px or more (the grid path).
+TEST(AdaptiveFilterPerRegion, WideWidthsBlendOnTheHalfResolutionGrid) {
+  perRegionSplice(Case{"15", 0.07, 0.5}, Case{"15", 0.03, 0.5}, true);
 }
 
 // The Phong exponent map against the exponent the head was rendered with:
