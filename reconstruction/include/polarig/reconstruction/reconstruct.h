@@ -45,10 +45,11 @@ struct ReconOptions {
   std::optional<double> diffuse_normal_sigma_px;
   std::optional<double> specular_normal_sigma_px;
   // With a width chosen from the data: also a width per region (each
-  // evaluated tile's own risk curve, regularised), the map filtered at the
-  // tiles' narrowest and widest width and blended per pixel by a smooth
-  // weight map. Off by default: measured on the skin takes, not better
-  // enough (docs/reconstruction.md "A width per region").
+  // evaluated tile's own risk curve, shrunk half-way toward the take's width),
+  // the map filtered at the tiles' narrowest and widest width and blended per
+  // pixel by a smooth weight map. Off by default: on the skin takes it is
+  // better on 29 of 32 maps, but not on two relief takes' specular
+  // (docs/reconstruction.md "A width per region").
   bool per_region_filter = false;
   // The Phong exponent map from the gradient shots (specular_exponent.exr),
   // where the specular signal allows (docs/reconstruction.md).
