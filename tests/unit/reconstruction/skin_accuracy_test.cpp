@@ -219,6 +219,7 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   ReconOptions opt;
   CameraMaps maps;
   const Errors def = errors(r, opt, maps);
+  const double take_filter_ms = maps.info["timing"]["normal_filter_ms"].get<double>();
   const double chosen_d = maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>();
   const double chosen_s = maps.info["parameters"]["specular_normal_sigma_px"].get<double>();
   const json filters = maps.info["parameters"]["normal_filters"];  // a copy: the sweep reuses maps
@@ -229,6 +230,7 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   regional.per_region_filter = true;
   const Errors reg = errors(r, regional, maps);
   const json reg_filters = maps.info["parameters"]["normal_filters"];
+  const double region_filter_ms = maps.info["timing"]["normal_filter_ms"].get<double>();
   for (const char* m : {"diffuse", "specular"}) {
     ASSERT_TRUE(reg_filters[m].contains("regions")) << m;
     EXPECT_EQ(reg_filters[m]["sigma_px"], filters[m]["sigma_px"]) << m << ": the take's width is the same";
@@ -242,11 +244,11 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
     return std::string(buf);
   };
   std::printf("  %s per region / per take: diffuse %.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s), specular "
-              "%.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s)\n",
+              "%.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s); normal filters %.1f / %.1f ms\n",
               caseName(k).c_str(), reg.diffuse, def.diffuse, 100 * (reg.diffuse / def.diffuse - 1), reg.diffuse_r2,
               def.diffuse_r2, regionSummary("diffuse").c_str(), reg.specular, def.specular,
               100 * (reg.specular / def.specular - 1), reg.specular_r2, def.specular_r2,
-              regionSummary("specular").c_str());
+              regionSummary("specular").c_str(), region_filter_ms, take_filter_ms);
   if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", reg_filters.dump().c_str());
   // The sweep with the truth: 0, 0.4-0.6 px in 0.1 px (0.25 px is no filter
   // at all: its neighbour taps are 3e-4), 0.75-3 px in 0.25, then 3.5, 4, 5, 6.
