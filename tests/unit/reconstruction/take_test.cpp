@@ -227,5 +227,27 @@ TEST_F(TakeDir, CliExitCodes) {
   EXPECT_TRUE(reconEmpty());
 }
 
+// --per-region-filter reaches recon.json: each map's width per region beside
+// the take's; without it there is none.
+TEST_F(TakeDir, CliPerRegionFilter) {
+  std::string out;
+  ASSERT_EQ(runCli(take_.string() + " --camera cam0 --no-geometry --per-region-filter", out), 0) << out;
+  auto filters = [&] {
+    std::ifstream in(take_ / "recon/cam0/recon.json");
+    return json::parse(in)["parameters"]["normal_filters"];
+  };
+  json f = filters();
+  for (const char* m : {"diffuse", "specular"}) {
+    ASSERT_TRUE(f[m].contains("regions")) << f.dump();
+    const json& g = f[m]["regions"];
+    EXPECT_LE(g["min_sigma_px"].get<double>(), g["max_sigma_px"].get<double>());
+    EXPECT_GT(g["tiles"].get<int>(), 0);
+  }
+  out.clear();
+  ASSERT_EQ(runCli(take_.string() + " --camera cam0 --no-geometry", out), 0) << out;
+  f = filters();
+  EXPECT_FALSE(f["specular"].contains("regions")) << f.dump();
+}
+
 }  // namespace
 }  // namespace polarig::recontest
