@@ -4,12 +4,17 @@
 // not reachable from the library). Reports the per-pixel work
 // (reconstructCamera) in ms, the ratio to a memory-bandwidth bound measured
 // in the same run (bytes the per-pixel work reads and writes / memcpy
-// bandwidth), and reconstructTake from frames on disk to every output file
-// flushed to disk, beside the OpenCV path it replaced (cv::imread, EXR zip
-// through cv::imencode, one atomic rename and directory sync per file),
-// alternated run by run, medians.
+// bandwidth), the wide normal filter's half-resolution Gaussian against the
+// direct one (one map, alternated), and reconstructTake from frames on disk
+// to every output file flushed to disk, with the files written during the
+// compute (the default) and after it, alternated run by run, medians, with
+// the process's CPU time beside the wall time (the machine is shared: the
+// 1-minute load average is printed beside every figure). --baseline adds the
+// OpenCV path of before 2026-12-17 (cv::imread, EXR zip through
+// cv::imencode, one atomic rename and directory sync per file).
 //
-//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H] [--exr C]
+//   build/release/bin/recon_bench [--runs N] [--threads T] [--dir DIR] [--width W --height H] [--exr C] [--baseline]
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <fcntl.h>
@@ -30,16 +35,32 @@
 #include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "bench_util.h"
 #include "polarig/common/files.h"
 #include "polarig/reconstruction/reconstruct.h"
+#include "../reconstruction/src/adaptive_filter.h"
+#include "../reconstruction/src/gaussian.h"
 
 using namespace polarig;
 using namespace polarig::reconstruction;
 namespace fs = std::filesystem;
 
 namespace {
+
+// "load 1.23": the 1-minute load average, printed beside every figure (the
+// machine is shared; absolute figures under load are inflated).
+std::string loadNow() {
+  double l = -1;
+  if (FILE* f = std::fopen("/proc/loadavg", "r")) {
+    if (std::fscanf(f, "%lf", &l) != 1) l = -1;
+    std::fclose(f);
+  }
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "load %.2f", l);
+  return buf;
+}
 
 double nowMs() {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now().time_since_epoch()).count();
@@ -135,7 +156,14 @@ double memcpyGBps(std::size_t bytes, int runs) {
 
 struct IoTimes {
   double total = 0, load = 0, compute = 0, write = 0;
+  double cpu = 0;  // CPU time of the process over the call (all threads), ms
 };
+
+double cpuMs() {
+  rusage u{};
+  getrusage(RUSAGE_SELF, &u);
+  return (u.ru_utime.tv_sec + u.ru_stime.tv_sec) * 1e3 + (u.ru_utime.tv_usec + u.ru_stime.tv_usec) / 1e3;
+}
 
 // The path reconstructTake took before 2026-12-17 (main at 966642e), kept here
 // as the baseline measured in the same run: frames decoded by cv::imread on
@@ -224,14 +252,16 @@ int main(int argc, char** argv) {
   std::string exr = ReconOptions{}.exr_compression;  // the library default
   app.add_option("--exr", exr, "EXR compression for the I/O figure: none, rle (default), zips, zip, piz");
   app.add_option("--dir", dir, "where the take is written for the I/O figure");
+  bool baseline = false;
+  app.add_flag("--baseline", baseline, "also time the OpenCV path of before 2026-12-17 (about 20 s a run)");
   CLI11_PARSE(app, argc, argv);
 
   const CameraInfo cam = camera(width, height);
   std::printf("reconstruction benchmark: 1 camera %dx%d (%.1f MP), 12 bit, polarized-gradient-15 (15 shots), %d threads\n",
               width, height, width * height / 1e6, threads);
   std::printf("machine: %s\n", bench::machineLine().c_str());
-  std::printf("command: %s --runs %d --threads %d --width %d --height %d --exr %s\n", argv[0], runs, threads, width,
-              height, exr.c_str());
+  std::printf("command: %s --runs %d --threads %d --width %d --height %d --exr %s%s   [%s]\n", argv[0], runs, threads,
+              width, height, exr.c_str(), baseline ? " --baseline" : "", loadNow().c_str());
   const double r0 = nowMs();
   const auto shots = renderSphere(cam);
   std::printf("rendered the take in %.0f ms\n", nowMs() - r0);
@@ -239,7 +269,7 @@ int main(int argc, char** argv) {
   ReconOptions opt;
   opt.threads = threads;
   opt.exr_compression = exr;
-  std::vector<double> per_pixel, filter, motion, wall, cold;
+  std::vector<double> per_pixel, filter, choice, motion, wall, cold;
   CameraMaps maps;  // reused across runs, as a long-lived worker would
   for (int i = 0; i < runs + 1; ++i) {
     const double t0 = nowMs();
@@ -257,6 +287,7 @@ int main(int argc, char** argv) {
     per_pixel.push_back(maps.info["timing"]["per_pixel_ms"].get<double>());
     motion.push_back(maps.info["timing"]["motion_ms"].get<double>());
     filter.push_back(maps.info["timing"]["normal_filter_ms"].get<double>());
+    choice.push_back(maps.info["timing"]["width_choice_ms"].get<double>());
   }
   {
     std::vector<double> fresh;
@@ -275,13 +306,71 @@ int main(int argc, char** argv) {
   const double bound_ms = bytes / (bw * 1e6);
   std::printf("memcpy bandwidth (512 MiB, read+write counted): %.2f GB/s\n", bw);
   std::printf("per-pixel work: %.1f MB read+written, bound %.1f ms\n", bytes / 1e6, bound_ms);
-  std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f\n", bench::median(per_pixel),
-              bench::median(per_pixel) / bound_ms);
-  std::printf("normal filters (widths chosen per take, %.2f / %.2f px):  median %.1f ms\n",
+  std::printf("per-pixel work (maps + mask): median %.1f ms, ratio to bound %.2f   [%s]\n", bench::median(per_pixel),
+              bench::median(per_pixel) / bound_ms, loadNow().c_str());
+  std::printf("normal filters (widths chosen per take, %.2f / %.2f px):  median %.1f ms, of which choosing the widths %.1f ms   [%s]\n",
               maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>(),
-              maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter));
-  std::printf("motion check:                 median %.1f ms\n", bench::median(motion));
-  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)\n", bench::median(wall));
+              maps.info["parameters"]["specular_normal_sigma_px"].get<double>(), bench::median(filter),
+              bench::median(choice), loadNow().c_str());
+  {
+    // A width per region (ReconOptions::per_region_filter) against the
+    // per-take filter, alternated in one run so both see the same load.
+    ReconOptions regional = opt;
+    regional.per_region_filter = true;
+    std::vector<double> take_ms, region_ms;
+    nlohmann::json regions;
+    for (int i = 0; i < runs; ++i)
+      for (int which = 0; which < 2; ++which) {
+        if (!reconstructCameraInto(cam, shots, {}, which ? regional : opt, maps)) return 1;
+        (which ? region_ms : take_ms).push_back(maps.info["timing"]["normal_filter_ms"].get<double>());
+        if (which) regions = maps.info["parameters"]["normal_filters"];
+      }
+    auto filteredAt = [&](const char* m) {
+      return regions[m].contains("regions") ? regions[m]["regions"]["filtered_at_px"].dump() : std::string("-");
+    };
+    std::printf("normal filters, width per region (filtered at diffuse %s, specular %s px): median %.1f ms against "
+                "%.1f ms per take, ratio %.2f   [%s]\n",
+                filteredAt("diffuse").c_str(), filteredAt("specular").c_str(), bench::median(region_ms),
+                bench::median(take_ms), bench::median(region_ms) / bench::median(take_ms), loadNow().c_str());
+  }
+  std::printf("motion check:                 median %.1f ms   [%s]\n", bench::median(motion), loadNow().c_str());
+  std::printf("reconstructCameraInto total (reused buffers): median %.1f ms   (target <= 300 ms)   [%s]\n",
+              bench::median(wall), loadNow().c_str());
+  {
+    // The wide Gaussian against the direct one it replaced, on this take's
+    // specular vectors (unnormalised: the filter's real input), alternated.
+    ReconOptions raw = opt;
+    raw.specular_normal_sigma_px = 0;
+    raw.diffuse_normal_sigma_px = 0;
+    raw.specular_exponent = false;
+    CameraMaps unfiltered;
+    if (!reconstructCameraInto(cam, shots, {}, raw, unfiltered)) return 1;
+    const double sigma = maps.info["parameters"]["specular_normal_sigma_px"].get<double>();
+    std::vector<double> half_res, direct;
+    cv::Mat out;
+    for (int i = 0; i < std::max(3, runs); ++i) {
+      double t0 = nowMs();
+      reconstruction::detail::gaussianFilter(unfiltered.normal_specular, out, sigma, threads);
+      half_res.push_back(nowMs() - t0);
+      const int r = reconstruction::detail::kernelRadius(sigma);
+      t0 = nowMs();
+      std::vector<std::thread> pool;
+      cv::Mat d(unfiltered.normal_specular.size(), CV_32FC3);
+      for (int t = 0; t < threads; ++t)
+        pool.emplace_back([&, t] {
+          const int y0 = d.rows * t / threads, y1 = d.rows * (t + 1) / threads;
+          cv::Mat band = d.rowRange(y0, y1);
+          cv::GaussianBlur(unfiltered.normal_specular.rowRange(y0, y1), band, cv::Size(2 * r + 1, 2 * r + 1), sigma,
+                           sigma, cv::BORDER_REPLICATE);
+        });
+      for (auto& th : pool) th.join();
+      direct.push_back(nowMs() - t0);
+    }
+    std::printf("one map's Gaussian at %.2f px: %s %.1f ms, direct %d taps %.1f ms, ratio %.2f   [%s]\n", sigma,
+                sigma >= reconstruction::detail::kWideSigmaPx ? "half-resolution" : "direct (narrow)",
+                bench::median(half_res), 2 * reconstruction::detail::kernelRadius(sigma) + 1, bench::median(direct),
+                bench::median(direct) / bench::median(half_res), loadNow().c_str());
+  }
 
   // With I/O: the take on disk, then reconstructTake (decode, compute, write
   // EXR/PNG, flush every file and the directories), alternated with the
@@ -300,29 +389,37 @@ int main(int argc, char** argv) {
   }
   std::ofstream(fs::path(dir) / "take.json") << m.dump();
   ::sync();
-  std::vector<IoTimes> now_t, before_t, cold_t;
+  std::vector<IoTimes> now_t, before_t, cold_t, serial_t;
   nlohmann::json chosen;
-  auto takeOnce = [&](std::vector<IoTimes>& into) -> bool {
-    auto r = reconstructTake(dir, opt);
+  auto takeOnce = [&](std::vector<IoTimes>& into, bool overlap = true) -> bool {
+    ReconOptions o = opt;
+    o.overlap_writes = overlap;
+    const double cpu0 = cpuMs();
+    auto r = reconstructTake(dir, o);
     if (!r) {
       std::fprintf(stderr, "reconstructTake: %s\n", r.error().message.c_str());
       return false;
     }
     const auto& t = r.value().metrics["cameras"]["cam0"]["timing_ms"];
     into.push_back({r.value().seconds * 1000, t["load"].get<double>(), t["compute"].get<double>(),
-                    t["write"].get<double>()});
+                    t["write"].get<double>(), cpuMs() - cpu0});
     std::ifstream rj(fs::path(dir) / "recon/cam0/recon.json");
     chosen = nlohmann::json::parse(rj, nullptr, false);
     return true;
   };
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
-    auto b = openCvPath(dir, cam, shots, opt);
-    if (!b) {
-      std::fprintf(stderr, "OpenCV path failed\n");
-      return 1;
+    if (baseline) {
+      const double cpu0 = cpuMs();
+      auto b = openCvPath(dir, cam, shots, opt);
+      if (!b) {
+        std::fprintf(stderr, "OpenCV path failed\n");
+        return 1;
+      }
+      b->cpu = cpuMs() - cpu0;
+      before_t.push_back(*b);
     }
-    before_t.push_back(*b);
     if (!takeOnce(now_t)) return 1;
+    if (!takeOnce(serial_t, false)) return 1;
   }
   for (int i = 0; i < std::max(1, runs / 2 + 1); ++i) {
     dropFromCache(dir);
@@ -331,22 +428,26 @@ int main(int argc, char** argv) {
   std::uintmax_t out_bytes = 0;
   for (const auto& e : fs::directory_iterator(fs::path(dir) / "recon/cam0")) out_bytes += e.file_size();
   auto row = [](const char* name, const std::vector<IoTimes>& v) {
-    std::vector<double> tot, load, comp, wr;
+    std::vector<double> tot, load, comp, wr, cpu;
     for (const IoTimes& t : v) {
       tot.push_back(t.total);
       load.push_back(t.load);
       comp.push_back(t.compute);
       wr.push_back(t.write);
+      cpu.push_back(t.cpu);
     }
-    std::printf("%-44s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync %5.0f)\n", name,
-                bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr));
+    std::printf("%-52s median %5.0f ms (decode 15 PGM %4.0f, compute %4.0f, write + fsync after it %5.0f; CPU %5.0f ms)   [%s]\n",
+                name, bench::median(tot), bench::median(load), bench::median(comp), bench::median(wr),
+                bench::median(cpu), loadNow().c_str());
     return bench::median(tot);
   };
-  const double before_ms = row("before: OpenCV path, EXR zip", before_t);
+  const double before_ms = baseline ? row("before: OpenCV path, EXR zip", before_t) : 0;
   const double now_ms = row(("reconstructTake, EXR " + exr + ", frames cached").c_str(), now_t);
+  const double serial_ms = row("  the same, files written after the compute", serial_t);
+  std::printf("writing during the compute: end to end ratio after-compute / during %.2f\n", serial_ms / now_ms);
   const double cold_ms = row(("reconstructTake, EXR " + exr + ", frames from disk").c_str(), cold_t);
-  std::printf("end to end ratio before / now: %.2f; outputs %.1f MB; filters chosen %.2f / %.2f px\n",
-              before_ms / now_ms, out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),
+  if (baseline) std::printf("end to end ratio before / now: %.2f\n", before_ms / now_ms);
+  std::printf("outputs %.1f MB; filters chosen %.2f / %.2f px\n", out_bytes / 1e6, chosen.at("parameters").value("diffuse_normal_sigma_px", -1.0),
               chosen.at("parameters").value("specular_normal_sigma_px", -1.0));
   fs::remove_all(dir);
   std::printf("result: compute %s (target <= 300 ms), end to end %s (target <= 1500 ms; frames from disk %s)\n",

@@ -2,8 +2,6 @@
 // row in chunks of kChunk pixels through plain float scratch arrays so every
 // loop is a straight pass g++ vectorises (this file is built with -O3
 // -fno-math-errno, see CMakeLists.txt). No allocation per pixel, no virtual calls.
-#include <sys/mman.h>
-
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -16,6 +14,9 @@
 #include <opencv2/imgproc.hpp>
 
 #include "adaptive_filter.h"
+#include "gaussian.h"
+#include "map_io.h"
+#include "staged.h"
 #include "specular_exponent.h"
 #include "plan.h"
 #include "polarig/reconstruction/undistort.h"
@@ -323,19 +324,6 @@ Counts runBand(const Plan& plan, const std::vector<const cv::Mat*>& images,
   return counts;
 }
 
-// Fresh output memory costs a page fault per 4 KiB on first touch (on the
-// benchmark VM more than the arithmetic); ask for transparent huge pages on
-// the untouched buffer (THP in "madvise" mode is Debian's default). Advisory:
-// failure changes nothing but speed.
-void adviseHugePages(const cv::Mat& m) {
-  if (m.empty()) return;
-  constexpr std::uintptr_t kHuge = 2u << 20;
-  const auto begin = reinterpret_cast<std::uintptr_t>(m.datastart);
-  const auto end = reinterpret_cast<std::uintptr_t>(m.dataend);
-  const std::uintptr_t a = (begin + kHuge - 1) & ~(kHuge - 1), b = end & ~(kHuge - 1);
-  if (b > a) ::madvise(reinterpret_cast<void*>(a), b - a, MADV_HUGEPAGE);
-}
-
 template <typename F>
 void parallelRows(int height, int threads, F&& f) {
   threads = std::clamp(threads, 1, std::max(1, height));
@@ -352,34 +340,93 @@ void parallelRows(int height, int threads, F&& f) {
 // the filter is a signal-weighted mean of directions that invalid pixels and
 // the background do not reach; only the direction is kept, so the weights
 // need no renormalising. Albedo maps are not filtered.
-// OpenCV's filter is single-threaded here; each thread filters a band of rows
-// into `scratch` (a band ROI reads its neighbour rows from the parent image,
-// so the result equals one whole-image pass). The kernel is cut at 2.5 sigma
-// (OpenCV's default for float images is 4 sigma: ~30 % more work for weights
-// below 1 %).
+// The Gaussian is gaussian.h's: direct, cut at 2.5 sigma (OpenCV's default
+// for float images is 4 sigma: ~30 % more work for weights below 1 %), and
+// through a half-resolution grid from 3 px on.
 void finishNormals(cv::Mat& vectors, cv::Mat& scratch, const cv::Mat& mask, double sigma_px, bool half_vector,
-                   const Params& p, int threads) {
-  const cv::Mat* source = &vectors;
-  if (sigma_px > 0) {
-    scratch.create(vectors.size(), vectors.type());
-    const int radius = static_cast<int>(std::ceil(2.5 * sigma_px));
-    const cv::Size ksize(2 * radius + 1, 2 * radius + 1);
-    parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
-      if (y1 <= y0) return;
-      cv::Mat out = scratch.rowRange(y0, y1);
-      cv::GaussianBlur(vectors.rowRange(y0, y1), out, ksize, sigma_px, sigma_px, cv::BORDER_REPLICATE);
+                   const Params& p, int threads, const detail::WidthMap* regions = nullptr) {
+  // One filtered copy of the vectors per width: none (the vectors
+  // themselves), direct into a scratch image, or (wide) the half-resolution
+  // grid, expanded row by row below (no full-size intermediate to write and
+  // read back). A width per region filters at two widths and blends them per
+  // pixel (WidthMap::weightRow).
+  struct Filtered {
+    const cv::Mat* source = nullptr;
+    bool wide = false;
+    detail::HalfResGrid grid;
+  };
+  const bool blend = regions && regions->active();
+  cv::Mat scratch_hi;
+  Filtered f[2];
+  auto prepare = [&](Filtered& out, double sigma, cv::Mat& dst) {
+    out.source = &vectors;
+    out.wide = sigma >= detail::kWideSigmaPx;
+    if (out.wide) {
+      detail::halfResGrid(vectors, sigma, threads, out.grid);
+    } else if (sigma > 0) {
+      detail::gaussianFilter(vectors, dst, sigma, threads);
+      out.source = &dst;
+    }
+  };
+  if (blend && regions->lo >= detail::kWideSigmaPx) {
+    // Both wide: one decimation, the two widths' Gaussians on the
+    // half-resolution grid, blended there (the weight varies over tens of
+    // pixels, so blending before the linear expansion is blending after it),
+    // then one expansion: the second width costs a quarter-size Gaussian.
+    f[0].source = &vectors;
+    f[0].wide = true;
+    detail::halfResGrid(vectors, regions->hi, threads, f[0].grid);
+    cv::Mat lo;
+    detail::filterGrid(f[0].grid, regions->lo, threads, lo);
+    cv::Mat& hi = f[0].grid.filtered;
+    parallelRows(hi.rows, threads, [&](int, int j0, int j1) {
+      std::vector<float> weight(static_cast<std::size_t>(vectors.cols));
+      for (int j = j0; j < j1; ++j) {
+        regions->weightRow(std::min(2 * j, vectors.rows - 1), vectors.cols, weight.data());
+        float* h = hi.ptr<float>(j);
+        const float* l = lo.ptr<float>(j);
+        for (int i = 0; i < hi.cols; ++i) {
+          const float w = weight[static_cast<std::size_t>(std::min(2 * i, vectors.cols - 1))];
+          for (int c = 0; c < 3; ++c) h[3 * i + c] = l[3 * i + c] + w * (h[3 * i + c] - l[3 * i + c]);
+        }
+      }
     });
-    source = &scratch;
+  } else {
+    prepare(f[0], blend ? regions->lo : sigma_px, scratch);
+    if (blend) prepare(f[1], regions->hi, scratch_hi);
   }
+  const bool blend_rows = blend && regions->lo < detail::kWideSigmaPx;
   parallelRows(vectors.rows, threads, [&](int, int y0, int y1) {
     std::vector<float> planes(4 * static_cast<std::size_t>(kChunk));
     float* qx = planes.data();
     float* qy = qx + kChunk;
     float* qz = qy + kChunk;
     float* ok = qz + kChunk;
+    const std::size_t row_floats = 3 * static_cast<std::size_t>(vectors.cols);
+    std::vector<float> expanded[2], expand_tmp, weight(blend_rows ? static_cast<std::size_t>(vectors.cols) : 0),
+        blended(blend_rows ? row_floats : 0);
+    for (int k = 0; k < (blend_rows ? 2 : 1); ++k)
+      if (f[k].wide) expanded[k].resize(row_floats);
+    auto rowOf = [&](int k, int y) -> const float* {
+      if (!f[k].wide) return f[k].source->ptr<float>(y);
+      detail::expandRow(f[k].grid, y, expanded[k].data(), expand_tmp);
+      return expanded[k].data();
+    };
     for (int y = y0; y < y1; ++y) {
+      const float* in_row = rowOf(0, y);
+      if (blend_rows) {
+        const float* hi_row = rowOf(1, y);
+        regions->weightRow(y, vectors.cols, weight.data());
+        for (int x = 0; x < vectors.cols; ++x) {
+          const float w = weight[static_cast<std::size_t>(x)];
+          for (int c = 0; c < 3; ++c) {
+            const std::size_t i = 3 * static_cast<std::size_t>(x) + static_cast<std::size_t>(c);
+            blended[i] = in_row[i] + w * (hi_row[i] - in_row[i]);
+          }
+        }
+        in_row = blended.data();
+      }
       const RowRays r = rowRays(p, y);
-      const float* in_row = source->ptr<float>(y);
       float* row = vectors.ptr<float>(y);
       const std::uint8_t* m = mask.ptr<std::uint8_t>(y);
       for (int x0 = 0; x0 < vectors.cols; x0 += kChunk) {
@@ -488,26 +535,35 @@ json motionScores(const Plan& plan, const std::vector<ShotFrame>& shots, const c
     parallelRows(bh, threads, [&](int t, int by0, int by1) {
       auto& r = res[static_cast<std::size_t>(t)];
       auto& f = full[static_cast<std::size_t>(t)];
-      // Integer row passes into per-block accumulators (no branch per pixel).
-      std::vector<std::int32_t> acc_r(static_cast<std::size_t>(bw)), acc_f(static_cast<std::size_t>(bw)),
-          acc_m(static_cast<std::size_t>(bw));
+      // Integer passes over whole rows into per-column sums of the block's
+      // rows (they vectorise), then the columns summed per block: the same
+      // integer sums as per-pixel accumulation into blocks, several times faster.
       const int xw = bw * kMotionBlock;
+      std::vector<std::int32_t> col_r(static_cast<std::size_t>(xw)), col_f(static_cast<std::size_t>(xw)),
+          col_m(static_cast<std::size_t>(xw)), acc_r(static_cast<std::size_t>(bw)), acc_f(static_cast<std::size_t>(bw)),
+          acc_m(static_cast<std::size_t>(bw));
       for (int by = by0; by < by1; ++by) {
-        std::fill(acc_r.begin(), acc_r.end(), 0);
-        std::fill(acc_f.begin(), acc_f.end(), 0);
-        std::fill(acc_m.begin(), acc_m.end(), 0);
+        std::fill(col_r.begin(), col_r.end(), 0);
+        std::fill(col_f.begin(), col_f.end(), 0);
+        std::fill(col_m.begin(), col_m.end(), 0);
         for (int yy = by * kMotionBlock; yy < (by + 1) * kMotionBlock; ++yy) {
-          const std::uint8_t* mr = mask.ptr<std::uint8_t>(yy);
-          const std::uint16_t *pr = P.ptr<std::uint16_t>(yy), *nr = M.ptr<std::uint16_t>(yy),
-                              *fr = F.ptr<std::uint16_t>(yy);
-          const std::uint16_t* dr = dark ? dark->ptr<std::uint16_t>(yy) : nullptr;
+          const std::uint8_t* __restrict mr = mask.ptr<std::uint8_t>(yy);
+          const std::uint16_t *__restrict pr = P.ptr<std::uint16_t>(yy), *__restrict nr = M.ptr<std::uint16_t>(yy),
+                                         *__restrict fr = F.ptr<std::uint16_t>(yy);
+          const std::uint16_t* __restrict dr = dark ? dark->ptr<std::uint16_t>(yy) : nullptr;
+          std::int32_t *__restrict cr = col_r.data(), *__restrict cf = col_f.data(), *__restrict cm = col_m.data();
           for (int x = 0; x < xw; ++x) {
-            const int d = dr ? dr[x] : off;
-            const std::size_t b = static_cast<std::size_t>(x / kMotionBlock);
-            acc_r[b] += pr[x] + nr[x] - fr[x] - d;
-            acc_f[b] += fr[x] - d;
-            acc_m[b] += mr[x] != 0;
+            const std::int32_t d = dr ? dr[x] : off;  // loop-invariant test: unswitched at -O3
+            cr[x] += pr[x] + nr[x] - fr[x] - d;
+            cf[x] += fr[x] - d;
+            cm[x] += mr[x] != 0;
           }
+        }
+        for (int bx = 0; bx < bw; ++bx) {
+          const std::size_t x = static_cast<std::size_t>(bx) * kMotionBlock;
+          acc_r[static_cast<std::size_t>(bx)] = col_r[x] + col_r[x + 1] + col_r[x + 2] + col_r[x + 3];
+          acc_f[static_cast<std::size_t>(bx)] = col_f[x] + col_f[x + 1] + col_f[x + 2] + col_f[x + 3];
+          acc_m[static_cast<std::size_t>(bx)] = col_m[x] + col_m[x + 1] + col_m[x + 2] + col_m[x + 3];
         }
         for (int bx = 0; bx < bw; ++bx) {
           if (acc_m[static_cast<std::size_t>(bx)] != kMotionBlock * kMotionBlock) continue;
@@ -552,6 +608,12 @@ Result<CameraMaps> reconstructCamera(const CameraInfo& cam, const std::vector<Sh
 
 Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
                              const std::vector<Vec3>& leds, const ReconOptions& opt, CameraMaps& maps) {
+  return detail::reconstructCameraStaged(cam, shots, leds, opt, maps, {});
+}
+
+Status detail::reconstructCameraStaged(const CameraInfo& cam, const std::vector<ShotFrame>& shots,
+                                       const std::vector<Vec3>& leds, const ReconOptions& opt, CameraMaps& maps,
+                                       const std::function<void(MapsReady)>& ready) {
   const double t0 = nowMs();
   if (shots.empty()) return paramError("shots", "no_shots", "camera " + cam.id + ": no shots to reconstruct");
   for (const ShotFrame& s : shots) {
@@ -704,7 +766,7 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   }
   for (const cv::Mat* m : {&maps.normal_diffuse, &maps.albedo_diffuse, &maps.normal_specular,
                            &maps.albedo_specular, &maps.mask})
-    adviseHugePages(*m);
+    detail::adviseHugePages(*m);
   Outputs o;
   o.nd = diffuse ? maps.normal_diffuse.ptr<float>() : nullptr;
   o.ad = diffuse ? maps.albedo_diffuse.ptr<float>() : nullptr;
@@ -738,6 +800,16 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
     counts[static_cast<std::size_t>(t)] = runBand(plan, images, raws, dark, black, p, mine, w, maxv, y0, y1);
   });
   for (std::size_t t = 1; t < block_sums.size(); ++t) block_sums[0] += block_sums[t];
+  // The albedos and the mask are final: a caller may start writing them
+  // while the normals are filtered. The exponent needs only the block sums.
+  if (ready) ready(detail::MapsReady::Albedos);
+  json exponent_info;
+  if (p.exponent) {
+    exponent_info = detail::estimateExponent(block_sums[0], maps.mask, maps.specular_exponent);
+  } else {
+    maps.specular_exponent.release();
+  }
+  if (ready) ready(detail::MapsReady::SpecularExponent);
   const double t_filter = nowMs();
   detail::NoiseModel noise;
   noise.images = &images;
@@ -746,6 +818,7 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   noise.inv_epd = p.inv_epd;
   noise.read_var = dark ? static_cast<float>(rn * rn) : p.rn2;
   json filters = json::object();
+  double width_choice_ms = 0;
   auto filterMap = [&](const char* name, cv::Mat& vectors, const std::array<Lin, 3>& num,
                        const std::optional<double>& fixed, bool half_vector) {
     double sigma = fixed ? *fixed : 0.0;
@@ -754,9 +827,14 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
       if (prefiltered && !(half_vector ? opt.specular_normal_sigma_px : opt.diffuse_normal_sigma_px))
         filters[name]["note"] = "smooth_sigma_px set: noise correlated between pixels, width not estimated";
     } else {
-      detail::WidthChoice c = detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads);
+      const double c0 = nowMs();
+      detail::WidthChoice c =
+          detail::chooseWidth(vectors, maps.mask, num, noise, 6.0, threads, opt.per_region_filter);
+      width_choice_ms += nowMs() - c0;
       sigma = c.sigma_px;
       filters[name] = std::move(c.info);
+      finishNormals(vectors, maps.filter_scratch, maps.mask, sigma, half_vector, p, threads, &c.regions);
+      return sigma;
     }
     finishNormals(vectors, maps.filter_scratch, maps.mask, sigma, half_vector, p, threads);
     return sigma;
@@ -764,15 +842,11 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
   double sigma_d = 0, sigma_s = 0;
   if (diffuse && p.defer_diffuse) sigma_d = filterMap("diffuse", maps.normal_diffuse, plan.diffuse_num, fixed_d, false);
   else if (diffuse) filters["diffuse"] = {{"method", "fixed"}, {"sigma_px", 0}};
+  if (ready) ready(detail::MapsReady::DiffuseNormals);
   if (plan.specular && p.defer_specular)
     sigma_s = filterMap("specular", maps.normal_specular, plan.specular_num, fixed_s, true);
   else if (plan.specular) filters["specular"] = {{"method", "fixed"}, {"sigma_px", 0}};
-  json exponent_info;
-  if (p.exponent) {
-    exponent_info = detail::estimateExponent(block_sums[0], maps.mask, maps.specular_exponent);
-  } else {
-    maps.specular_exponent.release();
-  }
+  if (ready) ready(detail::MapsReady::SpecularNormals);
   const double t1 = nowMs();
   Counts c;
   for (const Counts& x : counts) {
@@ -833,7 +907,8 @@ Status reconstructCameraInto(const CameraInfo& cam, const std::vector<ShotFrame>
                  {"motion_retake_threshold", opt.motion_retake_threshold},
                  {"threads", threads}}},
                {"metrics", metrics},
-               {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter}, {"motion_ms", t2 - t1}}}};
+               {"timing", {{"per_pixel_ms", t_filter - t0}, {"normal_filter_ms", t1 - t_filter},
+                 {"width_choice_ms", width_choice_ms}, {"motion_ms", t2 - t1}}}};
   if (p.exponent) {
     maps.info["methods"]["specular_exponent"] = exponent_info;
   } else if (plan.specular) {

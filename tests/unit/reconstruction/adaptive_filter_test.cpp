@@ -16,6 +16,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/sim/scene.h"
+#include "filter_scoring.h"
 #include "sphere.h"
 
 namespace polarig::recontest {
@@ -110,10 +111,7 @@ Rendered render(const Case& k, unsigned seed) {
   return r;
 }
 
-struct Errors {
-  double diffuse = 0, specular = 0;
-  double diffuse_r2 = 0, specular_r2 = 0;  // detail fidelity, see detailR2
-};
+using Errors = MapErrors;  // detail fidelity: see detailR2
 
 // Detail fidelity: R^2 of the map's high-pass band (wavelengths below about
 // 5 px: the map minus its Gaussian of sigma 1 px, whose response is 1/2 at
@@ -171,15 +169,11 @@ TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
   EXPECT_EQ(filters["diffuse"]["method"], "sure");
   EXPECT_EQ(filters["specular"]["method"], "sure");
   // The sweep with the truth, 0-4 px in 0.25 px steps, then to 6 px in 0.5.
-  double best_d = 1e9, best_s = 1e9, at_d = 0, at_s = 0, best_r2_s = 0;
-  for (double w = 0; w <= 6.0 + 1e-9; w += w < 4 ? 0.25 : 0.5) {
-    ReconOptions fixed;
-    fixed.diffuse_normal_sigma_px = w;
-    fixed.specular_normal_sigma_px = w;
-    const Errors e = errors(r, fixed, maps);
-    if (e.diffuse < best_d) best_d = e.diffuse, at_d = w;
-    if (e.specular < best_s) best_s = e.specular, at_s = w, best_r2_s = e.specular_r2;
-  }
+  std::vector<double> widths;
+  for (double w = 0; w <= 6.0 + 1e-9; w += w < 4 ? 0.25 : 0.5) widths.push_back(w);
+  const BestWidth best = bestFixedWidth(widths, [&](const ReconOptions& fixed) { return errors(r, fixed, maps); });
+  const double best_d = best.diffuse, best_s = best.specular, at_d = best.at_diffuse, at_s = best.at_specular,
+               best_r2_s = best.specular_r2;
   std::printf("%s-shot exposure %.2f relief %.1f deg: diffuse %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f, "
               "estimated rms %.2f), specular %.3f deg at %.2f px (best %.3f at %.2f, ratio %.3f); "
               "detail R2 specular %.2f (best width %.2f)\n",
@@ -189,6 +183,87 @@ TEST_P(AdaptiveFilter, DefaultWithinATenthOfTheBestFixedWidth) {
   if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", filters.dump().c_str());
   EXPECT_LE(def.diffuse, 1.1 * best_d) << "diffuse: chosen " << chosen_d << " px, best " << at_d << " px";
   EXPECT_LE(def.specular, 1.1 * best_s) << "specular: chosen " << chosen_s << " px, best " << at_s << " px";
+}
+
+// A width per region (ReconOptions::per_region_filter) on a take whose left
+// half is 4x dimmer than its right (two renders, each pixel's noise that of
+// its own exposure, spliced at a column): the tiles must choose different
+// widths, the maps are blended between them without a seam at the tiles'
+// borders, and the take's width and the error stay those of the per-take
+// filter or better.
+void perRegionSplice(const Case& bright, const Case& darker, bool both_wide) {
+  Rendered r = render(bright, 11);
+  const Rendered dim = render(darker, 12);
+  const int split = r.cam.width / 2;
+  for (std::size_t s = 0; s < r.shots.size(); ++s)
+    dim.shots[s].image.colRange(0, split).copyTo(r.shots[s].image.colRange(0, split));
+  ReconOptions opt;
+  CameraMaps maps;
+  const Errors take = errors(r, opt, maps);
+  const json take_filters = maps.info["parameters"]["normal_filters"];
+  const cv::Mat take_specular = maps.normal_specular.clone();
+  opt.per_region_filter = true;
+  const Errors regional = errors(r, opt, maps);
+  const json filters = maps.info["parameters"]["normal_filters"];
+  for (const char* m : {"diffuse", "specular"}) {
+    SCOPED_TRACE(m);
+    ASSERT_TRUE(filters[m].contains("regions"));
+    const json& g = filters[m]["regions"];
+    std::printf("%s per region: %s\n", m, g.dump().c_str());
+    EXPECT_EQ(filters[m]["sigma_px"], take_filters[m]["sigma_px"]);
+    EXPECT_LE(g["min_sigma_px"].get<double>(), g["median_sigma_px"].get<double>());
+    EXPECT_LE(g["median_sigma_px"].get<double>(), g["max_sigma_px"].get<double>());
+    double fractions = 0;
+    for (const auto& [w, f] : g["fraction_of_tiles"].items()) fractions += f.get<double>();
+    EXPECT_NEAR(fractions, 1.0, 1e-9);
+  }
+  const json& spec = filters["specular"]["regions"];
+  ASSERT_EQ(spec["filtered_at_px"].size(), 2u) << "the dim and the bright half should want different widths";
+  // Both widths from kWideSigmaPx on: blended on the half-resolution grid.
+  if (both_wide) {
+    ASSERT_GE(spec["filtered_at_px"][0].get<double>(), 3.0);
+  }
+  std::printf("per region / per take: diffuse %.3f / %.3f deg, specular %.3f / %.3f deg\n", regional.diffuse,
+              take.diffuse, regional.specular, take.specular);
+  EXPECT_LE(regional.specular, 1.03 * take.specular);  // measured +1.1 % on this smooth head (3 deg relief)
+  EXPECT_LE(regional.diffuse, 1.01 * take.diffuse);
+  // No seam: the change from the per-take map (the blend's effect, without
+  // most of the noise both share) steps between horizontally adjacent pixels
+  // no more on the columns across the tiles' borders than on those in between
+  // (a width constant per tile would step there: measured 1.32x with the
+  // nearest tile's weight instead of the bilinear one). Inside the head.
+  const int step = spec["tile_step_px"].get<int>(), ox = spec["grid_origin_px"][0].get<int>();
+  cv::Mat inner;
+  cv::erode(maps.mask, inner, cv::getStructuringElement(cv::MORPH_RECT, cv::Size(7, 7)));
+  const cv::Mat change = maps.normal_specular - take_specular;
+  double border = 0, elsewhere = 0;
+  std::size_t n_border = 0, n_elsewhere = 0;
+  for (int y = 0; y < change.rows; ++y)
+    for (int x = 1; x < change.cols; ++x) {
+      if (!inner.at<std::uint8_t>(y, x) || !inner.at<std::uint8_t>(y, x - 1) || std::abs(x - split) < 4) continue;
+      const double jump = cv::norm(change.at<cv::Vec3f>(y, x) - change.at<cv::Vec3f>(y, x - 1));
+      if (((x - ox) % step + step) % step == 0) {
+        border += jump;
+        ++n_border;
+      } else {
+        elsewhere += jump;
+        ++n_elsewhere;
+      }
+    }
+  ASSERT_GT(n_border, 100u);
+  ASSERT_GT(n_elsewhere, 100u);
+  const double ratio = (border / static_cast<double>(n_border)) / (elsewhere / static_cast<double>(n_elsewhere));
+  std::printf("step of the change across tile borders / elsewhere: %.3f\n", ratio);
+  EXPECT_LT(ratio, 1.15);
+}
+
+TEST(AdaptiveFilterPerRegion, DimAndBrightHalvesBlendWithoutSeams) {
+  perRegionSplice(Case{"15", 1.0, 3}, Case{"15", 0.25, 3}, false);
+}
+
+// Dim and smooth: every tile wants 3 px or more (the grid path).
+TEST(AdaptiveFilterPerRegion, WideWidthsBlendOnTheHalfResolutionGrid) {
+  perRegionSplice(Case{"15", 0.07, 0.5}, Case{"15", 0.03, 0.5}, true);
 }
 
 // The Phong exponent map against the exponent the head was rendered with:
@@ -203,25 +278,14 @@ TEST_P(SpecularExponent, WithinAFifthWhereTheSpecularSignalIsStrong) {
   CameraMaps maps;
   ASSERT_TRUE(reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps).ok());
   ASSERT_FALSE(maps.specular_exponent.empty());
-  std::vector<float> ks;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p)
-    if (r.truth_mask.at<std::uint8_t>(p)) ks.push_back(r.truth_ks.at<float>(p));
-  ASSERT_FALSE(ks.empty());
-  std::nth_element(ks.begin(), ks.begin() + static_cast<std::ptrdiff_t>(ks.size() / 2), ks.end());
-  const float median_ks = ks[ks.size() / 2];
-  double sum = 0;
-  std::size_t n = 0, strong = 0;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p) {
-    if (!r.truth_mask.at<std::uint8_t>(p) || !maps.mask.at<std::uint8_t>(p) || r.truth_ks.at<float>(p) < median_ks)
-      continue;
-    ++strong;
-    const float m = maps.specular_exponent.at<float>(p);
-    if (m <= 0) continue;
-    sum += std::abs(m - k.exponent) / k.exponent;
-    ++n;
-  }
-  ASSERT_GT(strong, 0u);
-  const double rel = n ? sum / static_cast<double>(n) : 1e9;
+  // The head was rendered with one exponent everywhere.
+  const cv::Mat truth_exponent(r.truth_ks.size(), CV_32FC1, cv::Scalar(k.exponent));
+  const ExponentError e =
+      exponentErrorWhereStrong(maps.specular_exponent, maps.mask, truth_exponent, r.truth_ks, r.truth_mask);
+  ASSERT_GT(e.strong, 0u);
+  const double rel = e.mean_relative;
+  const std::size_t n = e.estimated, strong = e.strong;
+  const float median_ks = e.median_ks;
   std::printf("%s-shot, exponent %.0f: mean relative error %.3f over %zu of %zu pixels with ks >= median %.3f; %s\n",
               k.protocol, k.exponent, rel, n, strong, median_ks,
               maps.info["methods"]["specular_exponent"].dump().c_str());

@@ -27,6 +27,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "polarig/sim/scene.h"
+#include "filter_scoring.h"
 #include "sphere.h"
 
 namespace polarig::recontest {
@@ -192,10 +193,7 @@ double detailR2(const cv::Mat& est, const cv::Mat& truth, const cv::Mat& mask_a,
   return tot > 0 ? 1 - res / tot : 0;
 }
 
-struct Errors {
-  double diffuse = 0, specular = 0;
-  double diffuse_r2 = 0, specular_r2 = 0;
-};
+using Errors = MapErrors;
 
 Errors errors(const Rendered& r, const ReconOptions& opt, CameraMaps& maps) {
   const auto st = reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps);
@@ -221,30 +219,62 @@ TEST_P(SkinAccuracy, DefaultWithinATenthOfTheBestFixedWidth) {
   ReconOptions opt;
   CameraMaps maps;
   const Errors def = errors(r, opt, maps);
+  const double take_filter_ms = maps.info["timing"]["normal_filter_ms"].get<double>();
   const double chosen_d = maps.info["parameters"]["diffuse_normal_sigma_px"].get<double>();
   const double chosen_s = maps.info["parameters"]["specular_normal_sigma_px"].get<double>();
   const json filters = maps.info["parameters"]["normal_filters"];  // a copy: the sweep reuses maps
   EXPECT_EQ(filters["diffuse"]["method"], "sure");
   EXPECT_EQ(filters["specular"]["method"], "sure");
+  // A width per region (ReconOptions::per_region_filter) on the same take.
+  ReconOptions regional = opt;
+  regional.per_region_filter = true;
+  const Errors reg = errors(r, regional, maps);
+  const json reg_filters = maps.info["parameters"]["normal_filters"];
+  const double region_filter_ms = maps.info["timing"]["normal_filter_ms"].get<double>();
+  for (const char* m : {"diffuse", "specular"}) {
+    ASSERT_TRUE(reg_filters[m].contains("regions")) << m;
+    EXPECT_EQ(reg_filters[m]["sigma_px"], filters[m]["sigma_px"]) << m << ": the take's width is the same";
+  }
+  auto regionSummary = [&](const char* m) {
+    const json& g = reg_filters[m]["regions"];
+    char buf[160];
+    std::snprintf(buf, sizeof buf, "%.2f/%.2f/%.2f px, %d of %d tiles own", g["min_sigma_px"].get<double>(),
+                  g["median_sigma_px"].get<double>(), g["max_sigma_px"].get<double>(),
+                  g["own_estimate"].get<int>(), g["tiles"].get<int>());
+    return std::string(buf);
+  };
+  std::printf("  %s per region / per take: diffuse %.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s), specular "
+              "%.3f / %.3f deg (%+.1f %%, R2 %.3f / %.3f; %s); normal filters %.1f / %.1f ms\n",
+              caseName(k).c_str(), reg.diffuse, def.diffuse, 100 * (reg.diffuse / def.diffuse - 1), reg.diffuse_r2,
+              def.diffuse_r2, regionSummary("diffuse").c_str(), reg.specular, def.specular,
+              100 * (reg.specular / def.specular - 1), reg.specular_r2, def.specular_r2,
+              regionSummary("specular").c_str(), region_filter_ms, take_filter_ms);
+  if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", reg_filters.dump().c_str());
   // The sweep with the truth: 0, 0.4-0.6 px in 0.1 px (0.25 px is no filter
   // at all: its neighbour taps are 3e-4), 0.75-3 px in 0.25, then 3.5, 4, 5, 6.
-  double best_d = 1e9, best_s = 1e9, at_d = 0, at_s = 0, best_r2_d = 0, best_r2_s = 0;
-  for (double w : {0.0, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5, 4.0, 5.0, 6.0}) {
-    ReconOptions fixed;
-    fixed.diffuse_normal_sigma_px = w;
-    fixed.specular_normal_sigma_px = w;
-    const Errors e = errors(r, fixed, maps);
-    if (std::getenv("POLARIG_FILTER_DUMP"))
-      std::printf("  fixed %.2f px: diffuse %.3f, specular %.3f deg (rms %.3f)\n", w, e.diffuse, e.specular,
-                  angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).rms_deg);
-    if (e.diffuse < best_d) best_d = e.diffuse, at_d = w, best_r2_d = e.diffuse_r2;
-    if (e.specular < best_s) best_s = e.specular, at_s = w, best_r2_s = e.specular_r2;
-  }
+  // Per region: every 32 px tile (11 mm) at its own best width of the sweep.
+  RegionOracle region_d(32), region_s(32);
+  const BestWidth best = bestFixedWidth(
+      {0.0, 0.4, 0.5, 0.6, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 2.75, 3.0, 3.5, 4.0, 5.0, 6.0},
+      [&](const ReconOptions& fixed) { return errors(r, fixed, maps); },
+      [&](double w, const Errors& e) {
+        region_d.add(maps.normal_diffuse, r.truth_diffuse, maps.mask, r.truth_mask);
+        region_s.add(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask);
+        if (std::getenv("POLARIG_FILTER_DUMP"))
+          std::printf("  fixed %.2f px: diffuse %.3f, specular %.3f deg (rms %.3f)\n", w, e.diffuse, e.specular,
+                      angularError(maps.normal_specular, r.truth_normal, maps.mask, r.truth_mask).rms_deg);
+      });
+  const double best_d = best.diffuse, best_s = best.specular, at_d = best.at_diffuse, at_s = best.at_specular,
+               best_r2_d = best.diffuse_r2, best_r2_s = best.specular_r2;
   std::printf("| %s | %s | %.2f | %.1f | %.3f (%.2f px) / %.3f (%.2f) = %.3f | %.3f (%.2f px) / %.3f (%.2f) = %.3f | "
               "%.2f / %.2f | %.2f / %.2f |\n",
               k.sensor, k.protocol, k.exposure, k.relief, def.diffuse, chosen_d, best_d, at_d, def.diffuse / best_d,
               def.specular, chosen_s, best_s, at_s, def.specular / best_s, def.diffuse_r2, best_r2_d, def.specular_r2,
               best_r2_s);
+  std::printf("  %s per region (32 px tiles, each at its best width, chosen with the truth): diffuse %.3f deg "
+              "(%.1f %% below the best single width), specular %.3f deg (%.1f %% below)\n",
+              caseName(k).c_str(), region_d.mean(), 100 * (1 - region_d.mean() / best_d), region_s.mean(),
+              100 * (1 - region_s.mean() / best_s));
   if (std::getenv("POLARIG_FILTER_DUMP")) std::printf("%s\n", filters.dump().c_str());
   EXPECT_LE(def.diffuse, 1.1 * best_d) << "diffuse: chosen " << chosen_d << " px, best " << at_d << " px";
   EXPECT_LE(def.specular, 1.1 * best_s) << "specular: chosen " << chosen_s << " px, best " << at_s << " px";
@@ -272,28 +302,12 @@ TEST_P(SkinExponent, WithinAFifthWhereTheSpecularSignalIsStrong) {
   CameraMaps maps;
   ASSERT_TRUE(reconstruction::reconstructCameraInto(r.cam, r.shots, {}, opt, maps).ok());
   ASSERT_FALSE(maps.specular_exponent.empty());
-  std::vector<float> ks;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p)
-    if (r.truth_mask.at<std::uint8_t>(p)) ks.push_back(r.truth_ks.at<float>(p));
-  ASSERT_FALSE(ks.empty());
-  std::nth_element(ks.begin(), ks.begin() + static_cast<std::ptrdiff_t>(ks.size() / 2), ks.end());
-  const float median_ks = ks[ks.size() / 2];
-  double sum = 0, lo = 1e9, hi = 0;
-  std::size_t n = 0, strong = 0;
-  for (int p = 0; p < r.truth_ks.rows * r.truth_ks.cols; ++p) {
-    if (!r.truth_mask.at<std::uint8_t>(p) || !maps.mask.at<std::uint8_t>(p) || r.truth_ks.at<float>(p) < median_ks)
-      continue;
-    ++strong;
-    const double truth = r.truth_exponent.at<float>(p);
-    lo = std::min(lo, truth);
-    hi = std::max(hi, truth);
-    const float m = maps.specular_exponent.at<float>(p);
-    if (m <= 0) continue;
-    sum += std::abs(m - truth) / truth;
-    ++n;
-  }
-  ASSERT_GT(strong, 0u);
-  const double rel = n ? sum / static_cast<double>(n) : 1e9;
+  const ExponentError e =
+      exponentErrorWhereStrong(maps.specular_exponent, maps.mask, r.truth_exponent, r.truth_ks, r.truth_mask);
+  ASSERT_GT(e.strong, 0u);
+  const double rel = e.mean_relative, lo = e.truth_min, hi = e.truth_max;
+  const std::size_t n = e.estimated, strong = e.strong;
+  const float median_ks = e.median_ks;
   std::printf("| %s | %s | %.2f | %.1f | exponent %.0f-%.0f | %.1f %% | %.0f %% of %zu px with ks >= %.3f |\n",
               k.sensor, k.protocol, k.exposure, k.relief, lo, hi, 100 * rel,
               100.0 * static_cast<double>(n) / static_cast<double>(strong), strong, median_ks);

@@ -6,6 +6,8 @@
 #include <sys/wait.h>
 
 #include <fstream>
+#include <iterator>
+#include <map>
 
 #include "sphere.h"
 
@@ -104,6 +106,33 @@ TEST_F(TakeDir, WritesEveryOutput) {
   EXPECT_EQ(entries, 2);
 }
 
+// Writing the maps while the camera is still computed (the default) gives
+// the same files, byte for byte, as writing them after it; only recon.json's
+// timing differs.
+TEST_F(TakeDir, FilesWrittenDuringTheComputeAreTheSameAsAfterIt) {
+  auto readAll = [](const fs::path& p) {
+    std::ifstream in(p, std::ios::binary);
+    return std::string(std::istreambuf_iterator<char>(in), {});
+  };
+  std::map<std::string, std::string> during, after;
+  for (bool overlap : {true, false}) {
+    ReconOptions opt;
+    opt.overlap_writes = overlap;
+    auto r = reconstructTake(take_, opt);
+    ASSERT_TRUE(r.ok()) << r.error().message;
+    auto& into = overlap ? during : after;
+    for (const auto& cam : {"cam0", "cam1"})
+      for (const auto& e : fs::directory_iterator(take_ / "recon" / cam))
+        if (e.path().filename() != "recon.json") into[std::string(cam) + "/" + e.path().filename().string()] = readAll(e.path());
+  }
+  EXPECT_EQ(during.size(), after.size());
+  EXPECT_GE(during.size(), 20u);  // 2 cameras x (5 EXR + mask + 5 previews + contact sheet)
+  for (const auto& [name, bytes] : during) {
+    ASSERT_TRUE(after.count(name)) << name;
+    EXPECT_TRUE(bytes == after.at(name)) << name << " differs";
+  }
+}
+
 TEST_F(TakeDir, OneCamera) {
   ReconOptions o;
   o.camera = "cam1";
@@ -196,6 +225,28 @@ TEST_F(TakeDir, CliExitCodes) {
   EXPECT_EQ(runCli(take_.string() + " --camera cam0", out), 2) << out;
   EXPECT_EQ(out, "polarig: reconstruct: frames/cam0/09_xp_parallel.pgm: no such file\n");
   EXPECT_TRUE(reconEmpty());
+}
+
+// --per-region-filter reaches recon.json: each map's width per region beside
+// the take's; without it there is none.
+TEST_F(TakeDir, CliPerRegionFilter) {
+  std::string out;
+  ASSERT_EQ(runCli(take_.string() + " --camera cam0 --no-geometry --per-region-filter", out), 0) << out;
+  auto filters = [&] {
+    std::ifstream in(take_ / "recon/cam0/recon.json");
+    return json::parse(in)["parameters"]["normal_filters"];
+  };
+  json f = filters();
+  for (const char* m : {"diffuse", "specular"}) {
+    ASSERT_TRUE(f[m].contains("regions")) << f.dump();
+    const json& g = f[m]["regions"];
+    EXPECT_LE(g["min_sigma_px"].get<double>(), g["max_sigma_px"].get<double>());
+    EXPECT_GT(g["tiles"].get<int>(), 0);
+  }
+  out.clear();
+  ASSERT_EQ(runCli(take_.string() + " --camera cam0 --no-geometry", out), 0) << out;
+  f = filters();
+  EXPECT_FALSE(f["specular"].contains("regions")) << f.dump();
 }
 
 }  // namespace

@@ -44,6 +44,13 @@ struct ReconOptions {
   // docs/reconstruction.md "Denoising".
   std::optional<double> diffuse_normal_sigma_px;
   std::optional<double> specular_normal_sigma_px;
+  // With a width chosen from the data: also a width per region (each
+  // evaluated tile's own risk curve, shrunk half-way toward the take's width),
+  // the map filtered at the tiles' narrowest and widest width and blended per
+  // pixel by a smooth weight map. Off by default: on the skin takes it is
+  // better on 29 of 32 maps, but not on two relief takes' specular
+  // (docs/reconstruction.md "A width per region").
+  bool per_region_filter = false;
   // The Phong exponent map from the gradient shots (specular_exponent.exr),
   // where the specular signal allows (docs/reconstruction.md).
   bool specular_exponent = true;
@@ -51,6 +58,10 @@ struct ReconOptions {
   // on float32 normals, several times faster), "none", "zips", "zip", "piz".
   // docs/session-format.md "Reconstruction outputs".
   std::string exr_compression = "rle";
+  // reconstructTake writes each map while the rest of the camera is computed
+  // (the albedos while the normals are filtered, ...); false: every file
+  // after the compute, as before 2026-12-17 (kept to measure the difference).
+  bool overlap_writes = true;
   // Set by another thread to stop reconstructTake at its next step (between
   // cameras and around each camera's compute and write): it then returns
   // NotAllowed "cancelled" and leaves recon/ as it was.
