@@ -197,10 +197,18 @@ class Load {
     std::vector<Clock::time_point> sent(n), due(n);
     std::vector<bool> waiting(n, true);  // a request is out on this connection
     std::vector<pollfd> pfds;
+    const auto begin = Clock::now();
     for (std::size_t i = 0; i < n; ++i) {
+      pfds.push_back({poll_fds_[i], POLLIN, 0});
+      if (interval_.count() > 0) {
+        // Monitors are not synchronised: spread their phases over the interval
+        // (in step, the last of 32 would wait for the 31 before it every time).
+        waiting[i] = false;
+        due[i] = begin + interval_ * static_cast<long>(i) / static_cast<long>(n);
+        continue;
+      }
       sent[i] = Clock::now();
       sendAll(poll_fds_[i], line);
-      pfds.push_back({poll_fds_[i], POLLIN, 0});
     }
     char buf[65536];
     while (!stop_ && Clock::now() < until) {

@@ -42,6 +42,7 @@ void ReconstructionWorker::submit(const std::string& take_id, const std::filesys
     std::lock_guard<std::mutex> g(mutex_);
     if (!stopping_ && jobs_.size() < bound_) {
       jobs_.push_back({take_id, take_dir});
+      ++waiting_;
       cv_.notify_one();
       return;
     }
@@ -62,6 +63,7 @@ void ReconstructionWorker::stop() {
     stopping_ = true;
     cancel_ = true;
     skipped_ += jobs_.size();
+    waiting_ -= jobs_.size();
     never_started.swap(jobs_);
     cv_.notify_one();
   }
@@ -86,12 +88,15 @@ void ReconstructionWorker::recordQc(const Job& job, const nlohmann::json& qc) {
   if (record_qc_) record_qc_(job.take_id, job.dir, qc);
 }
 
+// No lock: rig.status calls this on the I/O thread, and the worker thread,
+// which takes mutex_, runs at SCHED_IDLE. Pre-empted while holding it (by
+// anything at all), it would keep the answer waiting until the host idles;
+// priority inheritance does not lift SCHED_IDLE for a normal waiter.
 nlohmann::json ReconstructionWorker::counters() const {
-  std::lock_guard<std::mutex> g(mutex_);
-  return {{"reconstructions_waiting", jobs_.size() + (busy_ ? 1 : 0)},
-          {"reconstructions_completed", completed_},
-          {"reconstructions_failed", failed_},
-          {"reconstructions_skipped", skipped_}};
+  return {{"reconstructions_waiting", waiting_.load()},
+          {"reconstructions_completed", completed_.load()},
+          {"reconstructions_failed", failed_.load()},
+          {"reconstructions_skipped", skipped_.load()}};
 }
 
 void ReconstructionWorker::run() {
@@ -115,6 +120,7 @@ void ReconstructionWorker::run() {
       {
         std::lock_guard<std::mutex> g(mutex_);
         busy_ = false;
+        --waiting_;
         ++skipped_;
       }
       spdlog::warn("[{}] reconstruction cancelled by shutdown; run polarig reconstruct {} later", job.take_id,
@@ -125,6 +131,7 @@ void ReconstructionWorker::run() {
     {
       std::lock_guard<std::mutex> g(mutex_);
       busy_ = false;
+      --waiting_;
       ++(r ? completed_ : failed_);
     }
     // Geometry after the maps when the take has two calibrated cameras

@@ -63,7 +63,9 @@ class ReconstructionWorker final : public ReconstructionRunner {
   bool stopping_ = false;
   std::atomic<bool> cancel_{false};  // the take in progress stops at its next step
   bool busy_ = false;
-  std::uint64_t completed_ = 0, failed_ = 0, skipped_ = 0;
+  // Written under mutex_, read without it (counters()).
+  std::atomic<std::uint64_t> waiting_{0};  // queued + the one in progress
+  std::atomic<std::uint64_t> completed_{0}, failed_{0}, skipped_{0};
   std::thread thread_;
 };
 
