@@ -164,6 +164,18 @@ TEST(ConfigGeometry, PairsAreCameraIdsOfTheRigAndErrorsNameTheEntry) {
   EXPECT_NE(errorOf(k).find("reconstruction.geometry"), std::string::npos) << errorOf(k);
 }
 
+TEST(ConfigServer, IoNiceIsANiceValue) {
+  const json leds = {{"layout", "fibonacci"}, {"count", 156}};
+  EXPECT_EQ(parse(rigJson(leds)).server.io_nice, 0) << "unchanged unless asked";
+  json j = rigJson(leds);
+  j["server"] = {{"io_nice", -5}};
+  EXPECT_EQ(parse(j).server.io_nice, -5);
+  for (int bad : {-21, 20}) {
+    j["server"] = {{"io_nice", bad}};
+    EXPECT_NE(errorOf(j).find("server.io_nice"), std::string::npos) << bad << ": " << errorOf(j);
+  }
+}
+
 TEST(ConfigServer, ListenAddressesAndTheTokensFile) {
   const json leds = {{"layout", "fibonacci"}, {"count", 156}};
   json j = rigJson(leds);
