@@ -638,15 +638,17 @@ struct AravisCamera::Impl {
 
   void buildInfo(const std::string& name) {
     ArvCamera* cam = camera.get();
-    auto str = [&](const char* s) { return std::string(s ? s : ""); };
-    const char* vendor = arv_camera_get_vendor_name(cam, nullptr);
-    const char* model_name = arv_camera_get_model_name(cam, nullptr);
-    const char* serial = arv_camera_get_device_serial_number(cam, nullptr);
-    const char* device_id = arv_camera_get_device_id(cam, nullptr);
+    // Copied at once: the string a getter returns may live in a buffer that
+    // the next feature read reallocates (ASan caught a read after that free).
+    auto str = [](const char* s) { return std::string(s ? s : ""); };
+    const std::string vendor = str(arv_camera_get_vendor_name(cam, nullptr));
+    const std::string model_name = str(arv_camera_get_model_name(cam, nullptr));
+    const std::string serial = str(arv_camera_get_device_serial_number(cam, nullptr));
+    const std::string device_id = str(arv_camera_get_device_id(cam, nullptr));
     std::string timestamp = toString(ts_live);
-    info = {{"model", str(vendor) + " " + str(model_name)},
-            {"serial", str(serial)},
-            {"device_id", str(device_id)},
+    info = {{"model", vendor + " " + model_name},
+            {"serial", serial},
+            {"device_id", device_id},
             {"address", name},
             {"protocol", is_gv ? "GigE Vision" : "USB3 Vision"},
             {"pixel_format", params.pixel_format},
