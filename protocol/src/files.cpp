@@ -5,6 +5,7 @@
 #include <sys/syscall.h>
 #include <unistd.h>
 
+#include <cerrno>
 #include <cstdio>
 #include <ctime>
 #include <fstream>
@@ -316,12 +317,16 @@ Preview cachedPreview(const fs::path& file, const std::string& etag, std::string
   return future.get();
 }
 
+int setThisThreadNice(int nice) {
+  // Linux: a thread's nice value is per thread (its tid as the "process").
+  return ::setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), nice) == 0 ? 0 : errno;
+}
+
 void lowerThisThreadPriority() {
   thread_local bool lowered = false;
   if (lowered) return;
   lowered = true;
-  // Linux: a thread's nice value is per thread (its tid as the "process").
-  ::setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), 10);
+  setThisThreadNice(10);
 }
 
 }  // namespace polarig::protocol::detail

@@ -63,6 +63,10 @@ Preview makePreview(const std::filesystem::path& file, std::string_view format, 
 inline constexpr std::size_t kPreviewCacheEntries = 256;
 Preview cachedPreview(const std::filesystem::path& file, const std::string& etag, std::string_view format, int size);
 
+// Sets the calling thread's nice value (Linux: per thread). Returns 0, or
+// the errno of the refusal (raising priority needs CAP_SYS_NICE or RLIMIT_NICE).
+int setThisThreadNice(int nice);
+
 // Lowers the calling thread's CPU priority to nice 10, once per thread: the
 // file workers must not take CPU from capture on a busy host.
 void lowerThisThreadPriority();

@@ -5,9 +5,7 @@
 #include "polarig/protocol/server.h"
 
 #include <fcntl.h>
-#include <sys/resource.h>
 #include <sys/socket.h>
-#include <sys/syscall.h>
 #include <sys/stat.h>
 #include <sys/un.h>
 #include <unistd.h>
@@ -22,6 +20,7 @@
 #include <spdlog/spdlog.h>
 
 #include "core.h"
+#include "files.h"
 #include "jsonrpc.h"
 #include "polarig/common/clock.h"
 
@@ -731,11 +730,10 @@ void Core::start() {
   if (http_acceptor_) acceptHttp();
   thread_ = std::thread([this] {
     if (options_.io_nice != 0) {
-      // Linux: a thread's nice value is per thread (its tid as the "process").
-      if (::setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), options_.io_nice) != 0)
-        spdlog::info("protocol: I/O thread stays at the process's nice value ({}: {}); server.io_nice {} "
+      if (const int err = setThisThreadNice(options_.io_nice); err != 0)
+        spdlog::info("protocol: I/O thread stays at the process's nice value ({}); server.io_nice {} "
                      "needs CAP_SYS_NICE or RLIMIT_NICE",
-                     ::getpriority(PRIO_PROCESS, 0), std::strerror(errno), options_.io_nice);
+                     std::strerror(err), options_.io_nice);
     }
     for (;;) {
       try {
